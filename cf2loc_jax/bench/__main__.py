@@ -1,0 +1,64 @@
+"""``python -m cf2loc_jax.bench [--quick] [--only AREA ...] [--out DIR]``."""
+
+from __future__ import annotations
+
+import datetime
+import importlib
+import json
+import os
+import traceback
+
+from cf2loc_jax import bench
+from cf2loc_jax.errors import ArgumentParser, InputError, cli
+
+
+def _markdown(results: dict) -> str:
+    lines = ["# Benchmark results", "", f"Measured {results['date']} (`bin/bench{' --quick' if results['quick'] else ''}`).", ""]
+    lines += ["## Machine", ""] + [f"- {k}: {v}" for k, v in results["machine"].items()] + [""]
+    for area, res in results["areas"].items():
+        lines += [f"## {area}", "", "```json", json.dumps(res, indent=2, sort_keys=True), "```", ""]
+    return "\n".join(lines)
+
+
+@cli
+def main(argv: list[str] | None = None) -> None:
+    p = ArgumentParser(prog="cf2loc_jax.bench", description=__doc__)
+    p.add_argument("--quick", action="store_true", help="fewer repeats and smaller sizes")
+    p.add_argument("--only", nargs="+", choices=bench.AREAS, help="run only these areas")
+    p.add_argument("--out", default="benchmarks", help="folder for results.json and RESULTS.md")
+    args = p.parse_args(argv)
+    areas = args.only or bench.AREAS
+    out_json = os.path.join(args.out, "results.json")
+    results = {"areas": {}}
+    if os.path.exists(out_json) and args.only:  # keep the other areas' numbers
+        with open(out_json) as f:
+            results = json.load(f)
+    results.update(date=datetime.datetime.now().isoformat(timespec="seconds"), quick=args.quick, machine=bench.machine())
+    for area in areas:
+        try:
+            module = importlib.import_module(f"cf2loc_jax.bench.{area}")
+        except ModuleNotFoundError as e:
+            if e.name == f"cf2loc_jax.bench.{area}":
+                print(f"[bench] {area}: no benchmark module yet, skipped")
+                continue
+            raise
+        print(f"[bench] {area} ...", flush=True)
+        try:
+            results["areas"][area] = module.run(quick=args.quick)
+        except InputError:
+            raise
+        except Exception:  # one broken area must not lose the others' numbers
+            results["areas"][area] = {"error": traceback.format_exc(limit=3)}
+        print(json.dumps(results["areas"][area], indent=2, sort_keys=True))
+    os.makedirs(args.out, exist_ok=True)
+    tmp = out_json + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(results, f, indent=2, sort_keys=True)
+    os.replace(tmp, out_json)
+    with open(os.path.join(args.out, "RESULTS.md"), "w") as f:
+        f.write(_markdown(results))
+    print(f"[bench] wrote {out_json} and RESULTS.md")
+
+
+if __name__ == "__main__":
+    main()
