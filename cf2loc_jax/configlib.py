@@ -18,9 +18,6 @@ import yaml
 
 from cf2loc_jax.errors import InputError
 
-PREFIX = "--config."
-
-
 def load_file(path: str | os.PathLike, arg: str | None = None) -> ml_collections.ConfigDict:
     """Import a config file and return ``get_config(arg)`` (or ``get_config()``)."""
     path = os.fspath(path)
@@ -64,6 +61,11 @@ def _coerce(key: str, old: Any, raw: str) -> Any:
             raise InputError(f"config.{key} expects an integer, got {raw!r}")
         return value
     if isinstance(old, float):
+        if isinstance(value, str):  # YAML 1.1 reads "3e-4" as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"config.{key} expects a number, got {raw!r}")
         return float(value)
@@ -77,11 +79,11 @@ def _coerce(key: str, old: Any, raw: str) -> Any:
 
 
 def apply_overrides(config: ml_collections.ConfigDict, overrides: Iterable[str]) -> ml_collections.ConfigDict:
-    """Apply ``--config.a.b=value`` (or ``a.b=value``) strings; returns a new, locked config."""
+    """Apply ``--config.a.b=value`` (or ``config.a.b=value``) strings; returns a new, locked config."""
     config = config.copy_and_resolve_references()
     known = _leaf_keys(config)
     for item in overrides:
-        text = item[len(PREFIX):] if item.startswith(PREFIX) else item
+        text = item.removeprefix("--").removeprefix("config.")
         if "=" not in text:
             raise InputError(f"override {item!r} must look like --config.key=value")
         key, raw = text.split("=", 1)
