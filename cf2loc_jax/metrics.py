@@ -1,0 +1,100 @@
+"""Localization errors and recalls (REFERENCE.md §4).
+
+Position error in metres, angle error wrapped to [0, 180] deg. Recall at 0.1 / 0.5 / 1 m and at
+(1 m and 30 deg). F3Loc and SemRayLoc count ``error < threshold``, the official CF2Loc code
+``error <= threshold``: both are reported (``recall_lt_*`` and ``recall_le_*``). Best-of-N
+oracle recalls over the first N particles follow the official evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterable, Mapping
+
+import numpy as np
+
+from cf2loc_jax import geometry
+
+DISTANCE_THRESHOLDS_M = (0.1, 0.5, 1.0)
+JOINT_THRESHOLD = (1.0, 30.0)  # metres, degrees
+ORACLE_COUNTS = (8, 32, 64)
+
+
+def pose_errors(pred_px: np.ndarray, true_px: np.ndarray, resolution) -> tuple[np.ndarray, np.ndarray]:
+    """``(position error [m], angle error [deg])`` for poses ``[..., 3]`` in pixels."""
+    pred_px, true_px = np.asarray(pred_px, np.float64), np.asarray(true_px, np.float64)
+    res = np.asarray(resolution, np.float64)
+    xy = np.linalg.norm(pred_px[..., :2] - true_px[..., :2], axis=-1) * res
+    th = np.degrees(geometry.angle_error(pred_px[..., 2], true_px[..., 2]))
+    return xy, th
+
+
+def _name(t: float) -> str:
+    return f"{t:g}m"
+
+
+def recalls(xy_err: np.ndarray, th_err: np.ndarray) -> dict[str, float]:
+    """Both recall conventions at the protocol's thresholds, in percent."""
+    xy_err, th_err = np.asarray(xy_err), np.asarray(th_err)
+    out: dict[str, float] = {}
+    if xy_err.size == 0:
+        return out
+    d, a = JOINT_THRESHOLD
+    for op, cmp in (("lt", np.less), ("le", np.less_equal)):
+        for t in DISTANCE_THRESHOLDS_M:
+            out[f"recall_{op}_{_name(t)}"] = 100.0 * float(np.mean(cmp(xy_err, t)))
+        out[f"recall_{op}_{_name(d)}_{a:g}deg"] = 100.0 * float(np.mean(cmp(xy_err, d) & cmp(th_err, a)))
+    return out
+
+
+def oracle_recalls(particles_px: np.ndarray, true_px: np.ndarray, resolution) -> dict[str, float]:
+    """Best-of-N (first N particles) recall at 1 m and at 1 m + 30 deg, ``<=`` as the official."""
+    res = np.asarray(resolution, np.float64)
+    xy, th = pose_errors(particles_px, np.asarray(true_px)[..., None, :], res[..., None] if res.ndim else res)
+    d, a = JOINT_THRESHOLD
+    out = {}
+    for n in ORACLE_COUNTS:
+        m = min(n, particles_px.shape[-2])
+        out[f"best_of_{n}_le_1m"] = 100.0 * float(np.mean(np.min(xy[..., :m], -1) <= d))
+        out[f"best_of_{n}_le_1m_30deg"] = 100.0 * float(np.mean(np.any((xy[..., :m] <= d) & (th[..., :m] <= a), -1)))
+    return out
+
+
+def summary(xy_err: np.ndarray, th_err: np.ndarray) -> dict[str, float]:
+    """Recalls plus mean/median errors, as the official evaluation prints."""
+    out = recalls(xy_err, th_err)
+    if np.size(xy_err):
+        out.update(
+            mean_xy_m=float(np.mean(xy_err)),
+            median_xy_m=float(np.median(xy_err)),
+            mean_theta_deg=float(np.mean(th_err)),
+            median_theta_deg=float(np.median(th_err)),
+            count=int(np.size(xy_err)),
+        )
+    return out
+
+
+def table(rows: Mapping[str, Mapping[str, float]], op: str = "le") -> str:
+    """A Markdown table of recalls, one row per method/stage, for ``op`` in ``lt``/``le``."""
+    d, a = JOINT_THRESHOLD
+    keys = [f"recall_{op}_{_name(t)}" for t in DISTANCE_THRESHOLDS_M] + [f"recall_{op}_{_name(d)}_{a:g}deg"]
+    sym = "<" if op == "lt" else "<="
+    head = [f"{sym} {_name(t)}" for t in DISTANCE_THRESHOLDS_M] + [f"{sym} {_name(d)}, {a:g}°"]
+    lines = ["| | " + " | ".join(head) + " | n |", "|---|" + "---:|" * (len(head) + 1)]
+    for name, r in rows.items():
+        vals = " | ".join(f"{r[k]:.1f}" if k in r else "-" for k in keys)
+        lines.append(f"| {name} | {vals} | {r.get('count', '-')} |")
+    return "\n".join(lines)
+
+
+def random_pose_hits(free_mask: np.ndarray, true_px: np.ndarray, resolution: float, samples: int = 512,
+                     seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Chance level: per query, the fraction of uniformly random free-space poses within 1 m
+    (and within 1 m + 30 deg). ``free_mask`` is ``[H, W]`` bool, ``true_px`` ``[N, 3]``."""
+    rows, cols = np.nonzero(free_mask)
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, rows.size, size=samples)
+    rand = np.stack([cols[pick] + 0.5, rows[pick] + 0.5, rng.uniform(0, 2 * math.pi, samples)], -1)
+    xy, th = pose_errors(rand[None], np.asarray(true_px)[:, None], resolution)
+    d, a = JOINT_THRESHOLD
+    return np.mean(xy <= d, -1), np.mean((xy <= d) & (th <= a), -1)
