@@ -1,0 +1,741 @@
+"""One floorplan model: vector geometry in metres, its rasters, and the refiner's map crops.
+
+A :class:`Floorplan` holds walls, doors and windows as line segments and rooms as polygons, all in
+metres in the raster frame: the origin is the raster's top-left corner, ``x`` grows to the right
+(``x = col * resolution``) and ``y`` grows downwards (``y = row * resolution``), so a pose in
+metres divided by ``resolution`` is the internal pixel pose of REFERENCE.md §1. A pixel
+``(row, col)`` covers ``[col, col+1) x [row, row+1)`` in pixel units, as in :mod:`cf2loc_jax.rays`.
+
+Rasters follow the public datasets:
+
+* :func:`render_gray` -- Structured3D/F3Loc ``map.png``: walls 0 on 255, 1-px lines. F3Loc's
+  ``s3d/process/viewmap_s3d.py`` draws every room polygon's edges, cuts the edges a door
+  overlaps (a door is a gap, closed across the wall's thickness by the door polygon's short
+  edges) and never draws windows (the wall stays closed). Here the ``walls`` *are* those
+  lines: they must already leave gaps at doors (:meth:`Floorplan.with_door_gaps` cuts them for
+  a plan drawn with continuous walls); doors and windows are annotations that only the
+  semantic map and the renderer use.
+* :func:`render_semantic` -- SemRayLoc's ``floorplan_semantic.png`` (``data_utils/s3d/
+  create_floorplans.py``): the house footprint black, rooms white with black outlines, doors red
+  and windows blue, each filled and outlined, with matplotlib's line widths at SemRayLoc's
+  0.005 m/px, 1000 dpi (see the ``SEMANTIC_*`` constants).
+* :func:`semantic_labels` / :func:`onehot` -- the official 5-class decoding (free, wall, door,
+  window, other) of a colour map.
+
+JSON schema (``"format": "cf2loc-floorplan"``, ``"version": 1``) -- bring your own floorplan
+-------------------------------------------------------------------------------------------
+A floorplan file is one JSON object (also accepted: an object with the floorplan under the key
+``"floorplan"``, e.g. a synthetic ``scene.json``). Lengths are metres in the raster frame above::
+
+    {
+      "format": "cf2loc-floorplan", "version": 1,
+      "resolution": 0.02,              # metres per pixel of the raster (required, > 0)
+      "width_px": 600, "height_px": 450,   # raster size (optional: fitted to the geometry
+                                           #   plus a 0.5 m margin when absent)
+      "wall_thickness": 0.12,          # optional, metres (0 = thin walls); sizes door and
+                                       #   window boxes in the semantic map
+      "walls":   [[[x0, y0], [x1, y1]], ...],   # required, >= 1; the obstacle lines, with
+                                                #   gaps where doors are
+      "doors":   [[[x0, y0], [x1, y1]], ...],   # optional; across the opening, on the
+                                                #   wall's centre line
+      "windows": [[[x0, y0], [x1, y1]], ...],   # optional; along a wall
+      "rooms": [{"polygon": [[x, y], ...], "label": "kitchen"}, ...]
+                                       # required, >= 1 simple polygon; the free space
+                                       #   where a camera may stand ("label" optional)
+    }
+
+:meth:`Floorplan.validate` rejects (with :class:`~cf2loc_jax.errors.InputError`): a
+non-positive resolution, malformed arrays, zero-length segments, geometry outside the raster,
+rooms with fewer than 3 vertices, zero area or self-intersections, a door or window that does
+not lie on a wall, and a plan without free space. ``docs/floorplan_schema.md`` has an example.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+
+from cf2loc_jax.errors import InputError
+
+FORMAT_NAME = "cf2loc-floorplan"
+FORMAT_VERSION = 1
+
+S3D_RESOLUTION = 0.02  # m/px of Structured3D's (F3Loc) map.png
+DEFAULT_MARGIN_M = 0.5  # F3Loc's map bounds reserve 0.5 m around the geometry
+MAX_RASTER_PX = 20000  # refuse rasters whose side exceeds this (a resolution typo)
+MIN_SEGMENT_M = 1e-4  # shorter walls/doors/windows count as zero-length
+
+# SemRayLoc draws with matplotlib's default 1.5 pt lines (3 pt for doors) at 1000 dpi on a
+# 0.005 m/px canvas: 1.5 / 72 * 1000 px * 0.005 m/px = 0.104 m.
+SEMANTIC_LINE_M = 1.5 / 72.0 * 1000.0 * 0.005
+SEMANTIC_DOOR_LINE_M = 3.0 / 72.0 * 1000.0 * 0.005
+
+# Colours (RGB) and the official 5-class label ids.
+COLOR_FREE = (255, 255, 255)
+COLOR_WALL = (0, 0, 0)
+COLOR_DOOR = (255, 0, 0)
+COLOR_WINDOW = (0, 0, 255)
+LABEL_FREE, LABEL_WALL, LABEL_DOOR, LABEL_WINDOW, LABEL_OTHER = range(5)
+NUM_LABELS = 5
+
+# Official refiner crop (configs/PoseLocalRefiner_S3D_Dense.yaml).
+CROP_SIZE_M = 5.0
+CROP_OUT_SIZE = 256
+
+_CV_SHIFT = 4  # fixed-point fraction bits for cv2 drawing
+
+
+# --------------------------------------------------------------------------- model
+
+
+def _segments(value: Any, name: str, path: str | None) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a list of [[x0, y0], [x1, y1]] segments", path) from None
+    if arr.size == 0:
+        return np.zeros((0, 2, 2))
+    if arr.ndim != 3 or arr.shape[1:] != (2, 2):
+        raise InputError(
+            f"{name} must be a list of [[x0, y0], [x1, y1]] segments, got shape {arr.shape}", path
+        )
+    return arr
+
+
+def _freeze(arr: np.ndarray) -> np.ndarray:
+    arr = np.array(arr, dtype=np.float64)
+    arr.flags.writeable = False
+    return arr
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Floorplan:
+    """Vector floorplan in metres (raster frame, see the module docstring).
+
+    ``walls``, ``doors``, ``windows``: ``[N, 2, 2]`` segments; ``rooms``: ``[K, 2]`` polygons;
+    ``room_labels``: one string per room or empty; ``resolution``: m/px of the raster of
+    ``width_px x height_px`` pixels; ``wall_thickness``: metres (0 = thin walls).
+    """
+
+    walls: np.ndarray
+    rooms: tuple[np.ndarray, ...]
+    resolution: float
+    width_px: int
+    height_px: int
+    doors: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2, 2)))
+    windows: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2, 2)))
+    room_labels: tuple[str, ...] = ()
+    wall_thickness: float = 0.0
+
+    def __post_init__(self):
+        set_ = object.__setattr__
+        for name in ("walls", "doors", "windows"):
+            set_(self, name, _freeze(_segments(getattr(self, name), name, None)))
+        set_(self, "rooms", tuple(_freeze(np.asarray(r, dtype=np.float64)) for r in self.rooms))
+        set_(self, "room_labels", tuple(str(s) for s in self.room_labels))
+        set_(self, "resolution", float(self.resolution))
+        set_(self, "width_px", int(self.width_px))
+        set_(self, "height_px", int(self.height_px))
+        set_(self, "wall_thickness", float(self.wall_thickness))
+
+    # ---------------------------------------------------------------- construction
+
+    @classmethod
+    def fit(
+        cls,
+        walls: Any,
+        rooms: Sequence[Any],
+        resolution: float = S3D_RESOLUTION,
+        margin_m: float = DEFAULT_MARGIN_M,
+        **kwargs: Any,
+    ) -> "Floorplan":
+        """A floorplan whose raster covers the geometry plus ``margin_m`` right and below.
+
+        The geometry is used as given (not shifted); give it a margin from the origin too.
+        """
+        pts = [np.asarray(walls, dtype=np.float64).reshape(-1, 2)]
+        pts += [np.asarray(r, dtype=np.float64).reshape(-1, 2) for r in rooms]
+        for key in ("doors", "windows"):
+            if key in kwargs:
+                pts.append(np.asarray(kwargs[key], dtype=np.float64).reshape(-1, 2))
+        hi = np.concatenate(pts).max(axis=0) + margin_m
+        w, h = (int(math.ceil(v / resolution - 1e-9)) for v in hi)
+        return cls(walls=walls, rooms=tuple(rooms), resolution=resolution, width_px=w, height_px=h, **kwargs)
+
+    @property
+    def width_m(self) -> float:
+        return self.width_px * self.resolution
+
+    @property
+    def height_m(self) -> float:
+        return self.height_px * self.resolution
+
+    def with_resolution(self, resolution: float) -> "Floorplan":
+        """The same metric geometry on a raster of ``resolution`` m/px (same extent in metres)."""
+        if not (math.isfinite(resolution) and resolution > 0):
+            raise InputError(f"resolution must be a positive number, got {resolution}")
+        w = int(math.ceil(self.width_m / resolution - 1e-9))
+        h = int(math.ceil(self.height_m / resolution - 1e-9))
+        return dataclasses.replace(self, resolution=resolution, width_px=w, height_px=h)
+
+    def with_door_gaps(self, tol_m: float | None = None) -> "Floorplan":
+        """Cut every wall that a door lies along, so that the door becomes a gap (S3D style).
+
+        For plans drawn with continuous walls through the doorways. A wall is cut where a door
+        segment is parallel to it (within 2 deg) and within ``tol_m`` of its line (default:
+        half the wall thickness plus one pixel).
+        """
+        tol = self.wall_thickness / 2 + self.resolution if tol_m is None else tol_m
+        walls = [w for w in self.walls]
+        for door in self.doors:
+            cut = [piece for w in walls for piece in _subtract_segment(w, door, tol)]
+            if len(cut) != len(walls) and self.wall_thickness > 0:
+                # Close the wall body across its thickness at both jambs, as S3D's door
+                # polygon's short edges do.
+                box = opening_boxes(door[None], self.wall_thickness)[0]
+                cut += [box[[0, 3]], box[[1, 2]]]
+            walls = cut
+        return dataclasses.replace(self, walls=np.asarray(walls).reshape(-1, 2, 2))
+
+    # ---------------------------------------------------------------- JSON
+
+    def to_dict(self) -> dict:
+        rooms = []
+        for i, poly in enumerate(self.rooms):
+            entry: dict[str, Any] = {"polygon": _round(poly)}
+            if self.room_labels:
+                entry["label"] = self.room_labels[i]
+            rooms.append(entry)
+        return {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "resolution": self.resolution,
+            "width_px": self.width_px,
+            "height_px": self.height_px,
+            "wall_thickness": self.wall_thickness,
+            "walls": _round(self.walls),
+            "doors": _round(self.doors),
+            "windows": _round(self.windows),
+            "rooms": rooms,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Any, path: str | os.PathLike | None = None, validate: bool = True) -> "Floorplan":
+        """Parse the JSON schema of the module docstring; :class:`InputError` on bad input."""
+        p = None if path is None else os.fspath(path)
+        if isinstance(d, dict) and isinstance(d.get("floorplan"), dict):
+            d = d["floorplan"]
+        if not isinstance(d, dict):
+            raise InputError("a floorplan must be a JSON object", p)
+        fmt = d.get("format", FORMAT_NAME)
+        if fmt != FORMAT_NAME:
+            raise InputError(f"unknown format {fmt!r} (expected {FORMAT_NAME!r})", p)
+        version = d.get("version", FORMAT_VERSION)
+        if version != FORMAT_VERSION:
+            raise InputError(f"unsupported version {version!r} (this reader knows {FORMAT_VERSION})", p)
+        for key in ("resolution", "walls", "rooms"):
+            if key not in d:
+                raise InputError(f"missing required key {key!r}", p)
+        res = d["resolution"]
+        if isinstance(res, bool) or not isinstance(res, (int, float)) or not (math.isfinite(res) and res > 0):
+            raise InputError(f"resolution must be a positive number, got {res!r}", p)
+        walls = _segments(d["walls"], "walls", p)
+        doors = _segments(d.get("doors", []), "doors", p)
+        windows = _segments(d.get("windows", []), "windows", p)
+        if not isinstance(d["rooms"], list):
+            raise InputError("rooms must be a list of {\"polygon\": [[x, y], ...]} objects", p)
+        polys, labels = [], []
+        for i, room in enumerate(d["rooms"]):
+            poly = room.get("polygon") if isinstance(room, dict) else None
+            try:
+                arr = np.asarray(poly, dtype=np.float64)
+            except (TypeError, ValueError):
+                arr = np.zeros((0,))
+            if arr.ndim != 2 or arr.shape[-1] != 2:
+                raise InputError(f"room {i} needs a \"polygon\": [[x, y], ...]", p)
+            polys.append(arr)
+            labels.append(str(room.get("label", "")))
+        thickness = d.get("wall_thickness", 0.0)
+        if isinstance(thickness, bool) or not isinstance(thickness, (int, float)) or not thickness >= 0:
+            raise InputError(f"wall_thickness must be a number >= 0, got {thickness!r}", p)
+        kwargs = dict(doors=doors, windows=windows, room_labels=tuple(labels) if any(labels) else (),
+                      wall_thickness=float(thickness))
+        size = [d.get("width_px"), d.get("height_px")]
+        if size == [None, None]:
+            if walls.size == 0:
+                raise InputError("no walls", p)
+            fp = cls.fit(walls, polys, float(res), **kwargs)
+        else:
+            for key, v in zip(("width_px", "height_px"), size):
+                if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                    raise InputError(f"{key} must be a positive integer, got {v!r}", p)
+            fp = cls(walls=walls, rooms=tuple(polys), resolution=float(res), width_px=size[0],
+                     height_px=size[1], **kwargs)
+        if validate:
+            fp.validate(p)
+        return fp
+
+    @classmethod
+    def from_json(cls, path: str | os.PathLike, validate: bool = True) -> "Floorplan":
+        """Read (and by default validate) a floorplan JSON file."""
+        try:
+            with open(path, encoding="utf-8") as f:
+                d = json.load(f)
+        except OSError as e:
+            raise InputError(f"cannot read floorplan: {e.strerror}", path) from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise InputError(f"not valid JSON ({e})", path) from None
+        return cls.from_dict(d, path, validate)
+
+    def to_json(self, path: str | os.PathLike, extra: dict | None = None) -> None:
+        """Write the schema (plus ``extra`` top-level keys) atomically (temp file, rename)."""
+        d = self.to_dict()
+        if extra:
+            d.update(extra)
+        write_text_atomic(path, json.dumps(d, indent=1) + "\n")
+
+    # ---------------------------------------------------------------- checks
+
+    def validate(self, path: str | os.PathLike | None = None) -> "Floorplan":
+        """Raise :class:`InputError` naming the first problem; return ``self`` when valid."""
+        p = None if path is None else os.fspath(path)
+        res = self.resolution
+        if not (math.isfinite(res) and res > 0):
+            raise InputError(f"resolution must be a positive number, got {res}", p)
+        if not (1 <= self.width_px <= MAX_RASTER_PX and 1 <= self.height_px <= MAX_RASTER_PX):
+            raise InputError(
+                f"raster of {self.width_px} x {self.height_px} px is outside 1..{MAX_RASTER_PX} px "
+                f"(resolution {res} m/px)", p)
+        if not (math.isfinite(self.wall_thickness) and self.wall_thickness >= 0):
+            raise InputError(f"wall_thickness must be >= 0, got {self.wall_thickness}", p)
+        if len(self.walls) == 0:
+            raise InputError("no walls", p)
+        extent = np.array([self.width_m, self.height_m])
+        for kind, segs in (("wall", self.walls), ("door", self.doors), ("window", self.windows)):
+            for i, s in enumerate(segs):
+                if not np.all(np.isfinite(s)):
+                    raise InputError(f"{kind} {i} has a non-finite coordinate", p)
+                if np.hypot(*(s[1] - s[0])) < MIN_SEGMENT_M:
+                    raise InputError(f"{kind} {i} has zero length at {_fmt(s[0])}", p)
+                if np.any(s < 0) or np.any(s > extent):
+                    raise InputError(
+                        f"{kind} {i} {_fmt(s[0])}-{_fmt(s[1])} lies outside the "
+                        f"{extent[0]:.2f} x {extent[1]:.2f} m raster", p)
+        if self.room_labels and len(self.room_labels) != len(self.rooms):
+            raise InputError(f"{len(self.room_labels)} room labels for {len(self.rooms)} rooms", p)
+        if not self.rooms:
+            raise InputError("no free space: the floorplan has no rooms", p)
+        for i, poly in enumerate(self.rooms):
+            name = f"room {i}" + (f" ({self.room_labels[i]})" if self.room_labels and self.room_labels[i] else "")
+            if poly.ndim != 2 or poly.shape[0] < 3 or poly.shape[1] != 2:
+                raise InputError(f"{name} needs at least 3 vertices", p)
+            if not np.all(np.isfinite(poly)):
+                raise InputError(f"{name} has a non-finite coordinate", p)
+            if np.any(poly < 0) or np.any(poly > extent):
+                raise InputError(f"{name} lies outside the {extent[0]:.2f} x {extent[1]:.2f} m raster", p)
+            if np.any(np.hypot(*(np.roll(poly, -1, axis=0) - poly).T) < MIN_SEGMENT_M):
+                raise InputError(f"{name} repeats a vertex", p)
+            bad = polygon_self_intersection(poly)
+            if bad is not None:
+                raise InputError(f"{name} is self-intersecting (edges {bad[0]} and {bad[1]})", p)
+            if abs(polygon_area(poly)) < 1e-6:
+                raise InputError(f"{name} has zero area", p)
+        tol = self.wall_thickness / 2 + max(2 * res, 0.02)
+        for kind, segs in (("door", self.doors), ("window", self.windows)):
+            for i, s in enumerate(segs):
+                if not _on_wall(s, self.walls, tol):
+                    raise InputError(f"{kind} {i} {_fmt(s[0])}-{_fmt(s[1])} is not on a wall", p)
+        if not np.any(free_mask(self)):
+            raise InputError("no free space: the rooms cover no pixel that is not a wall", p)
+        return self
+
+
+def _round(arr: Any) -> list:
+    return np.round(np.asarray(arr, dtype=np.float64), 6).tolist()
+
+
+def _fmt(pt: np.ndarray) -> str:
+    return f"({pt[0]:.3f}, {pt[1]:.3f})"
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+# --------------------------------------------------------------------------- 2-D helpers
+
+
+def polygon_area(poly: np.ndarray) -> float:
+    """Signed shoelace area (positive when counter-clockwise in a y-up frame)."""
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def segments_intersect(p: np.ndarray, q: np.ndarray, eps: float = 1e-9) -> bool:
+    """Whether closed segments ``p`` and ``q`` (``[2, 2]`` each) share a point."""
+    o = [_cross(p[1] - p[0], q[k] - p[0]) for k in (0, 1)]
+    o += [_cross(q[1] - q[0], p[k] - q[0]) for k in (0, 1)]
+    if o[0] * o[1] < 0 and o[2] * o[3] < 0:
+        return True
+    tol = eps * max(1.0, float(np.abs(np.concatenate([p, q])).max()))
+    return any(point_segment_distance(a, seg) <= tol for a, seg in ((q[0], p), (q[1], p), (p[0], q), (p[1], q)))
+
+
+def polygon_self_intersection(poly: np.ndarray) -> tuple[int, int] | None:
+    """The first pair of non-adjacent edges that touch, or ``None`` for a simple polygon."""
+    n = len(poly)
+    edges = [np.stack([poly[i], poly[(i + 1) % n]]) for i in range(n)]
+    for i in range(n):
+        for j in range(i + 1, n):
+            adjacent = j == i + 1 or (i == 0 and j == n - 1)
+            if adjacent:
+                # Adjacent edges may only share their common vertex: fold-backs overlap.
+                a, b = edges[i], edges[j]
+                da, db = a[1] - a[0], b[1] - b[0]
+                if abs(_cross(da, db)) <= 1e-12 * np.dot(da, da) * np.dot(db, db) and np.dot(da, db) < 0:
+                    return (i, j)
+                continue
+            if segments_intersect(edges[i], edges[j]):
+                return (i, j)
+    return None
+
+
+def point_segment_distance(pt: np.ndarray, seg: np.ndarray) -> float:
+    """Euclidean distance from ``pt`` ``[2]`` to the closed segment ``seg`` ``[2, 2]``."""
+    d = seg[1] - seg[0]
+    dd = float(np.dot(d, d))
+    t = 0.0 if dd == 0 else min(max(float(np.dot(pt - seg[0], d)) / dd, 0.0), 1.0)
+    return float(np.hypot(*(pt - (seg[0] + t * d))))
+
+
+def _on_wall(s: np.ndarray, walls: np.ndarray, tol: float) -> bool:
+    """Both ends within ``tol`` of a wall and a parallel wall within ``tol`` of the line."""
+    if not all(min(point_segment_distance(e, w) for w in walls) <= tol for e in s):
+        return False
+    d = s[1] - s[0]
+    d = d / np.hypot(*d)
+    mid = 0.5 * (s[0] + s[1])
+    for w in walls:
+        e = w[1] - w[0]
+        e = e / np.hypot(*e)
+        if abs(_cross(d, e)) < math.sin(math.radians(5)):
+            off = abs(_cross(e, mid - w[0]))  # distance of the midpoint to the wall's line
+            # The wall must reach along the opening: overlap or abut within tol.
+            t = sorted(float(np.dot(x - w[0], e)) for x in s)
+            if off <= tol and t[0] <= np.hypot(*(w[1] - w[0])) + tol and t[1] >= -tol:
+                return True
+    return False
+
+
+def _subtract_segment(wall: np.ndarray, door: np.ndarray, tol: float) -> list[np.ndarray]:
+    """``wall`` minus the stretch covered by ``door`` when they are collinear within ``tol``."""
+    e = wall[1] - wall[0]
+    length = float(np.hypot(*e))
+    e = e / length
+    d = door[1] - door[0]
+    if abs(_cross(e, d / np.hypot(*d))) > math.sin(math.radians(2)):
+        return [wall]
+    if max(abs(_cross(e, x - wall[0])) for x in door) > tol:
+        return [wall]
+    t0, t1 = sorted(float(np.dot(x - wall[0], e)) for x in door)
+    if t1 <= 0 or t0 >= length:
+        return [wall]
+    pieces = []
+    for a, b in ((0.0, t0), (t1, length)):
+        if b - a > MIN_SEGMENT_M:
+            pieces.append(np.stack([wall[0] + a * e, wall[0] + b * e]))
+    return pieces
+
+
+# --------------------------------------------------------------------------- rasters
+
+
+def _cv_points(points_m: np.ndarray, resolution: float) -> np.ndarray:
+    """Metres -> cv2 fixed-point pixel coordinates (cv2 puts pixel centres at integers)."""
+    return np.round((np.asarray(points_m) / resolution - 0.5) * (1 << _CV_SHIFT)).astype(np.int32)
+
+
+def _draw_segments(img: np.ndarray, segs: np.ndarray, resolution: float, color, width_m: float | None) -> None:
+    thickness = 1 if width_m is None else max(1, int(round(width_m / resolution)))
+    for s in _cv_points(segs, resolution):
+        cv2.line(img, tuple(int(v) for v in s[0]), tuple(int(v) for v in s[1]), color, thickness,
+                 cv2.LINE_8, _CV_SHIFT)
+
+
+def _fill_polygons(img: np.ndarray, polys: Sequence[np.ndarray], resolution: float, color) -> None:
+    if len(polys):
+        cv2.fillPoly(img, [_cv_points(p, resolution) for p in polys], color, cv2.LINE_8, _CV_SHIFT)
+
+
+def render_gray(fp: Floorplan) -> np.ndarray:
+    """S3D/F3Loc ``map.png``: uint8 ``[H, W]``, walls as 1-px lines of 0 on 255."""
+    img = np.full((fp.height_px, fp.width_px), 255, dtype=np.uint8)
+    _draw_segments(img, fp.walls, fp.resolution, 0, None)
+    return img
+
+
+def polygon_mask(polys: Sequence[np.ndarray], resolution: float, height_px: int, width_px: int) -> np.ndarray:
+    """bool ``[H, W]``: pixels whose centre lies inside any polygon (even-odd rule per polygon)."""
+    mask = np.zeros((height_px, width_px), dtype=bool)
+    yc = (np.arange(height_px) + 0.5) * resolution
+    for poly in polys:
+        a = np.asarray(poly, dtype=np.float64)
+        b = np.roll(a, -1, axis=0)
+        crosses = (a[None, :, 1] <= yc[:, None]) != (b[None, :, 1] <= yc[:, None])  # [H, E]
+        rows, edges = np.nonzero(crosses)
+        if rows.size == 0:
+            continue
+        ea, eb = a[edges], b[edges]
+        x = ea[:, 0] + (yc[rows] - ea[:, 1]) * (eb[:, 0] - ea[:, 0]) / (eb[:, 1] - ea[:, 1])
+        # Each crossing toggles the parity of every pixel centre to its right.
+        start = np.clip(np.ceil(x / resolution - 0.5), 0, width_px).astype(np.int64)
+        toggles = np.zeros((height_px, width_px + 1), dtype=np.int64)
+        np.add.at(toggles, (rows, start), 1)
+        mask |= (np.cumsum(toggles, axis=1)[:, :width_px] & 1).astype(bool)
+    return mask
+
+
+def free_mask(fp: Floorplan) -> np.ndarray:
+    """bool ``[H, W]``: pixels centred inside a room and not on a wall line (where poses may be)."""
+    return polygon_mask(fp.rooms, fp.resolution, fp.height_px, fp.width_px) & (render_gray(fp) == 255)
+
+
+def opening_boxes(segs: np.ndarray, thickness_m: float) -> list[np.ndarray]:
+    """Rectangles ``[4, 2]`` of the given thickness centred on each segment (door/window boxes)."""
+    boxes = []
+    for s in segs:
+        d = s[1] - s[0]
+        n = np.array([-d[1], d[0]]) / np.hypot(*d) * thickness_m / 2
+        boxes.append(np.stack([s[0] + n, s[1] + n, s[1] - n, s[0] - n]))
+    return boxes
+
+
+def render_semantic(fp: Floorplan) -> np.ndarray:
+    """SemRayLoc-style ``floorplan_semantic.png``: uint8 RGB ``[H, W, 3]``.
+
+    Drawing order follows matplotlib's (all fills, then all outlines): footprint (rooms grown
+    by the wall thickness) black; rooms white; door boxes red; window boxes blue; room outlines
+    and walls black (``SEMANTIC_LINE_M``); door outlines red (``SEMANTIC_DOOR_LINE_M``); window
+    outlines blue (``SEMANTIC_LINE_M``).
+    """
+    res = fp.resolution
+    img = np.full((fp.height_px, fp.width_px, 3), 255, dtype=np.uint8)
+    doors = opening_boxes(fp.doors, fp.wall_thickness)
+    windows = opening_boxes(fp.windows, fp.wall_thickness)
+    foot = np.zeros((fp.height_px, fp.width_px), dtype=np.uint8)
+    _fill_polygons(foot, fp.rooms, res, 1)
+    _fill_polygons(foot, doors, res, 1)
+    grow = int(round(fp.wall_thickness / res))
+    if grow > 0:
+        foot = cv2.dilate(foot, np.ones((2 * grow + 1, 2 * grow + 1), np.uint8))
+    img[foot > 0] = COLOR_WALL
+    _fill_polygons(img, fp.rooms, res, COLOR_FREE)
+    _fill_polygons(img, doors, res, COLOR_DOOR)
+    _fill_polygons(img, windows, res, COLOR_WINDOW)
+    outlines = [np.stack([r, np.roll(r, -1, axis=0)], axis=1) for r in fp.rooms]
+    _draw_segments(img, np.concatenate(outlines + [fp.walls]), res, COLOR_WALL, SEMANTIC_LINE_M)
+    for boxes, color, width in ((doors, COLOR_DOOR, SEMANTIC_DOOR_LINE_M), (windows, COLOR_WINDOW, SEMANTIC_LINE_M)):
+        if boxes:
+            edges = np.concatenate([np.stack([b, np.roll(b, -1, axis=0)], axis=1) for b in boxes])
+            _draw_segments(img, edges, res, color, width)
+    return img
+
+
+def semantic_labels(rgb: np.ndarray) -> np.ndarray:
+    """The official 5-class decoding of an RGB floorplan: uint8 ``[H, W]`` of
+    free 0, wall 1, door 2, window 3, other 4 (REFERENCE.md §2 thresholds)."""
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[-1] != 3:
+        raise ValueError(f"expected an RGB image [H, W, 3], got shape {rgb.shape}")
+    c = rgb.astype(np.int16)
+    r, g, b = c[..., 0], c[..., 1], c[..., 2]
+    mean = c.mean(axis=-1)
+    door = (r > 120) & ((r - np.maximum(g, b)) > 50)
+    window = (b > 120) & ((b - np.maximum(r, g)) > 50)
+    wall = (mean < 120) & ~door & ~window
+    free = (mean > 220) & ~door & ~window
+    labels = np.full(rgb.shape[:2], LABEL_OTHER, dtype=np.uint8)
+    labels[free] = LABEL_FREE
+    labels[wall] = LABEL_WALL
+    labels[door] = LABEL_DOOR
+    labels[window] = LABEL_WINDOW
+    return labels
+
+
+def onehot(labels: np.ndarray) -> np.ndarray:
+    """float32 ``[H, W, 5]`` one-hot of ``semantic_labels`` (channel order free, wall, door, window, other)."""
+    labels = np.asarray(labels)
+    if labels.size and (labels.min() < 0 or labels.max() >= NUM_LABELS):
+        raise ValueError(f"labels must lie in 0..{NUM_LABELS - 1}")
+    return np.eye(NUM_LABELS, dtype=np.float32)[labels]
+
+
+def read_floorplan_png(
+    path: str | os.PathLike,
+    mode: str = "gray",
+    resolution: float | None = None,
+    target_resolution: float | None = None,
+) -> np.ndarray:
+    """Read a raster floorplan: ``mode`` ``"gray"`` (uint8 ``[H, W]``, walls dark on 255, as
+    ``cv2.IMREAD_GRAYSCALE`` like the official loader), ``"rgb"`` (uint8 ``[H, W, 3]``) or
+    ``"labels"`` (:func:`semantic_labels` of the colours).
+
+    With ``resolution`` (the file's m/px) and ``target_resolution`` the raster is resampled so
+    that one pixel is ``target_resolution`` metres: area averaging for a gray map shrunk
+    (a wall keeps every pixel it touches below 255), nearest otherwise.
+    """
+    if mode not in ("gray", "rgb", "labels"):
+        raise ValueError(f"mode must be 'gray', 'rgb' or 'labels', got {mode!r}")
+    if not os.path.isfile(path):
+        raise InputError("floorplan image not found", path)
+    flag = cv2.IMREAD_GRAYSCALE if mode == "gray" else cv2.IMREAD_COLOR
+    img = cv2.imread(os.fspath(path), flag)
+    if img is None or img.size == 0:
+        raise InputError("cannot decode floorplan image", path)
+    if mode != "gray":
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if (resolution is None) != (target_resolution is None):
+        raise ValueError("give both resolution and target_resolution, or neither")
+    if resolution is not None and target_resolution is not None:
+        for name, v in (("resolution", resolution), ("target_resolution", target_resolution)):
+            if not (math.isfinite(v) and v > 0):
+                raise InputError(f"{name} must be a positive number, got {v}", path)
+        scale = resolution / target_resolution
+        h, w = img.shape[:2]
+        size = (max(1, int(round(w * scale))), max(1, int(round(h * scale))))
+        interp = cv2.INTER_AREA if (mode == "gray" and scale < 1) else cv2.INTER_NEAREST
+        img = cv2.resize(img, size, interpolation=interp)
+        if mode == "gray" and scale < 1:
+            img = np.where(img < 255, np.minimum(img, 254), 255).astype(np.uint8)
+    if mode == "labels":
+        img = semantic_labels(img)
+    return img
+
+
+# --------------------------------------------------------------------------- refiner crops
+
+
+def crop_side_px(resolution: float, size_m: float = CROP_SIZE_M) -> int:
+    """Side of the raw crop in map pixels: ``max(1, round(size_m / resolution))`` (official)."""
+    return max(1, int(round(size_m / resolution)))
+
+
+def _crop(map_img, pose_px, resolution, size_m, out_size, nearest, border_value, oriented):
+    img = np.asarray(map_img)
+    x, y, theta = (float(v) for v in np.asarray(pose_px, dtype=np.float64).reshape(-1)[:3])
+    c = crop_side_px(resolution, size_m)
+    angle = math.degrees(theta) + 90.0 if oriented else 0.0
+    # The official code pads the map by c px first; with a constant border of the same value
+    # the warp reads identical numbers, so the pad is folded into the affine map.
+    m = cv2.getRotationMatrix2D((x, y), angle, 1.0)
+    m[0, 2] += c / 2.0 - x
+    m[1, 2] += c / 2.0 - y
+    interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    n_ch = 1 if img.ndim == 2 else img.shape[2]
+    border = (float(border_value),) * min(n_ch, 4)
+    out = cv2.warpAffine(img, m, (c, c), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+    if img.ndim == 3 and out.ndim == 2:
+        out = out[..., None]
+    if c != out_size:
+        out = cv2.resize(out, (out_size, out_size), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+        if img.ndim == 3 and out.ndim == 2:
+            out = out[..., None]
+    return out
+
+
+def crop_oriented(
+    map_img: np.ndarray,
+    pose_px: np.ndarray,
+    resolution: float,
+    size_m: float = CROP_SIZE_M,
+    out_size: int = CROP_OUT_SIZE,
+    nearest: bool = False,
+    border_value: float = 255,
+) -> np.ndarray:
+    """The official refiner crop (``pose_local_refiner.crop_local_map_np``, oriented).
+
+    Rotates the map by ``deg(theta) + 90`` about the pose (``cv2.getRotationMatrix2D``), cuts
+    ``crop_side_px`` pixels so the heading points image-up and the pose's local ``+y`` (on-screen
+    right) points image-right, then resizes to ``out_size`` (area; ``nearest=True`` for label
+    maps, where the official code uses ``border_value=4``, "other"). Like the official code the
+    pose is read in cv2's pixel-centre coordinates. Any channel count.
+    """
+    return _crop(map_img, pose_px, resolution, size_m, out_size, nearest, border_value, True)
+
+
+def crop_axis_aligned(
+    map_img: np.ndarray,
+    pose_px: np.ndarray,
+    resolution: float,
+    size_m: float = CROP_SIZE_M,
+    out_size: int = CROP_OUT_SIZE,
+    nearest: bool = False,
+    border_value: float = 255,
+) -> np.ndarray:
+    """The official axis-aligned ablation (``refiner_oriented_crop: false``): no rotation."""
+    return _crop(map_img, pose_px, resolution, size_m, out_size, nearest, border_value, False)
+
+
+def crop_pixel_from_local(
+    local_m: np.ndarray,
+    resolution: float,
+    size_m: float = CROP_SIZE_M,
+    out_size: int = CROP_OUT_SIZE,
+    oriented: bool = True,
+) -> np.ndarray:
+    """Crop pixel ``[..., 2]`` (col, row; cv2 pixel-centre coordinates) of a point at ``local_m``.
+
+    ``local_m`` ``[..., 2]`` is (forward, right) metres in the pose's frame for the oriented
+    crop (geometry's local ``+x``, ``+y``), and (dx, dy) metres along the map axes for the
+    axis-aligned crop.
+    """
+    local = np.asarray(local_m, dtype=np.float64)
+    c = crop_side_px(resolution, size_m)
+    if oriented:
+        du, dv = local[..., 1], -local[..., 0]
+    else:
+        du, dv = local[..., 0], local[..., 1]
+    s = out_size / c
+    u = (c / 2.0 + du / resolution + 0.5) * s - 0.5
+    v = (c / 2.0 + dv / resolution + 0.5) * s - 0.5
+    return np.stack([u, v], axis=-1)
+
+
+def local_from_crop_pixel(
+    uv: np.ndarray,
+    resolution: float,
+    size_m: float = CROP_SIZE_M,
+    out_size: int = CROP_OUT_SIZE,
+    oriented: bool = True,
+) -> np.ndarray:
+    """Inverse of :func:`crop_pixel_from_local`."""
+    uv = np.asarray(uv, dtype=np.float64)
+    c = crop_side_px(resolution, size_m)
+    s = out_size / c
+    du = ((uv[..., 0] + 0.5) / s - 0.5 - c / 2.0) * resolution
+    dv = ((uv[..., 1] + 0.5) / s - 0.5 - c / 2.0) * resolution
+    if oriented:
+        return np.stack([-dv, du], axis=-1)
+    return np.stack([du, dv], axis=-1)
