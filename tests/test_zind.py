@@ -239,6 +239,10 @@ def test_schema_wdo_triplets_pairs_and_errors(tmp_path):
     np.testing.assert_allclose(g.rooms[0], ROOM_M, atol=1e-9)
     np.testing.assert_allclose(g.doors[0], [[0, 6], [0, 7]], atol=1e-9)
     np.testing.assert_allclose(Z.floor_geometry(floor, "redraw", t.path).rooms[0], ROOM_M, atol=1e-9)
+    d = json.loads((tour / "zind_data.json").read_text())
+    d["merger"]["floor_02"] = d["merger"]["floor_01"]
+    d["scale_meters_per_coordinate"]["floor_02"] = None
+    assert [f.name for f in Z.scaled_floors(Z.parse_tour(d, "t.json"))] == ["floor_01"]  # unscaled floor left out
     with pytest.raises(Z.InputError, match="neither triplets nor pairs"):
         Z._wdo_segments([[0, 0]] * 5, "doors", "x.json")
     d = json.loads((tour / "zind_data.json").read_text())

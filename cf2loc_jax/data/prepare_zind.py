@@ -193,19 +193,28 @@ def prepare_tour(tour_dir: str | os.PathLike, out_root: str | os.PathLike, cfg: 
     out_root = Path(out_root)
     tour = zind.read_tour(Path(tour_dir) / "zind_data.json")
     results = []
-    for floor in zind.scaled_floors(tour):
+    floors = zind.scaled_floors(tour)
+    kept = {f.name for f in floors}
+    for floor in tour.floors:
+        if floor.name not in kept:
+            tqdm.write(f"warning: {tour.path}: {floor.name} has no scale or no panorama; skipped", file=sys.stderr)
+    for floor in floors:
         name = scene_name(Path(tour_dir).name, floor.name)
         if is_complete(out_root / name):
-            n = sum(1 for line in open(out_root / name / "poses_map.txt", encoding="utf-8") if line.strip())
+            with open(out_root / name / "poses_map.txt", encoding="utf-8") as f:
+                n = sum(1 for line in f if line.strip())
             results.append(SceneResult(name, n, True, math.nan))
         else:
             results.append(write_scene(tour, floor, out_root, cfg))
     return results
 
 
+def _init_worker() -> None:
+    cv2.setNumThreads(1)  # parallelism comes from the processes
+
+
 def _worker(tour_dir: str, out_root: str, cfg: PrepareConfig) -> tuple[str, list[SceneResult] | str]:
-    """Process-pool entry: bad input comes back as its one-line message, bugs still raise."""
-    cv2.setNumThreads(1)
+    """One tour: bad input comes back as its one-line message, bugs still raise."""
     try:
         return tour_dir, prepare_tour(tour_dir, out_root, cfg)
     except errors.InputError as e:
@@ -312,10 +321,14 @@ def prepare(
                 collect(*_worker(str(t), str(out), cfg))
         else:
             ctx = multiprocessing.get_context("spawn")
-            with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as pool:
                 futures = [pool.submit(_worker, str(t), str(out), cfg) for t in todo]
-                for fut in cf.as_completed(futures):
-                    collect(*fut.result())
+                try:
+                    for fut in cf.as_completed(futures):
+                        collect(*fut.result())
+                except BaseException:  # interrupted, or a bug: do not start the queued tours
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise
     finally:
         bar.close()
         try:

@@ -25,21 +25,25 @@ Coordinate frames and the mirror question (REFERENCE.md §2)
   40 deg counter-clockwise *in the true top view*, i.e. at ``heading - 40 deg`` in a row-down frame.
 * **Official poses**: ``theta = radians(90 - rho') - radians(psi)`` -- the *negated* true
   heading. The official script draws the map with ``row = +y`` and casts depth rays along
-  ``(cos, +sin)(theta + offsets)``, which is the mirror image of the view; SemRayLoc stores the
-  same ``theta`` and casts ``(cos, -sin)``, which is consistent with the image but mirrors
-  F3Loc's column handedness.
+  ``(cos, +sin)(theta + offsets)``, which is the mirror image of the view. SemRayLoc stores the
+  same ``theta`` and casts ``(cos, -sin)`` on the same ``row = +y`` map: the true heading, but
+  with column 0 at ``heading - fov/2``, F3Loc's column order mirrored.
 
 **Our convention** (``frame="consistent"``, the default): the map is drawn with ``row = -y``
 (a vertical mirror of the true top view, the handedness of F3Loc's Structured3D maps) and the pose
 keeps the official ``theta``. In that frame ``theta`` *is* the heading ``(cos, sin)`` in
 ``(col, row)`` and the image's left edge looks along ``theta + fov/2``, exactly the internal
 convention of REFERENCE.md §1-2, so :func:`cf2loc_jax.rays.depth_columns` gives a depth40 that
-agrees with the panorama. Evidence on zillow/zind's ``sample_tour`` (32 panoramas, 128 views):
-depth40 against the depth of each panorama's own annotated layout (:func:`layout_depth_columns`)
-has a median absolute error of 0.053 m with ``row = -y`` and 0.753 m with ``row = +y`` (the
-official script's own output: 0.735 m); the vertical image gradient at the wall-floor row
-predicted from the map is higher with ``row = -y`` in 31 of 32 panoramas. ``frame="official"``
-reproduces the official layout (``row = +y``, same ``theta``) for the released checkpoints.
+agrees with the panorama. Evidence on zillow/zind's ``sample_tour`` (32 panoramas, 128 views),
+prepared in both frames: depth40 against the depth of each panorama's own annotated layout
+(:func:`layout_depth_columns`) has a median absolute error of 0.050 m with ``row = -y`` (about
+half the drawn wall width) and 0.746 m with ``row = +y`` (the official script's own output:
+0.735 m). From the pixels alone: the vertical image gradient at the wall-floor row predicted
+from depth (row ``cy + fy * camera_height / depth``) is higher with ``row = -y`` in 29 of 32
+panoramas (full 360 deg; mean 26.1 vs 17.0) and in 36 of the 49 views whose floor line is in the
+image. ``tests/test_zind.py`` checks the same on an analytically rendered tour.
+``frame="official"`` reproduces the official layout (``row = +y``, same ``theta``) for the
+released checkpoints, whose training data had this mirror.
 """
 
 from __future__ import annotations
@@ -87,7 +91,7 @@ class Transform2D:
         )
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class Layout:
     """One layout (``layout_complete`` / ``layout_raw`` / a redraw room) in its own frame.
 
@@ -100,7 +104,7 @@ class Layout:
     windows: np.ndarray
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class Pano:
     """One panorama of ``merger/<floor>/<complete room>/<partial room>/<pano>``."""
 
@@ -116,7 +120,7 @@ class Pano:
     layout_complete: Layout | None
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class Floor:
     """One floor: its metric scale (``None`` when ZInD has none) and panoramas in official order."""
 
@@ -127,7 +131,7 @@ class Floor:
     redraw_rooms: tuple[Layout, ...]
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class Tour:
     path: str  # the zind_data.json file
     floors: tuple[Floor, ...]
@@ -156,22 +160,23 @@ def _get(d: Any, key: str, where: str, path: str) -> Any:
     return d[key]
 
 
-def _points(value: Any, where: str, path: str) -> np.ndarray:
+def _array(value: Any, shape: tuple[int, ...], what: str, where: str, path: str) -> np.ndarray:
+    """A finite float array ``[N, *shape]`` (``N`` may be 0) or an :class:`InputError`."""
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError(f"{where}: expected a list of [x, y] points", path) from None
+        raise InputError(f"{where}: expected {what}", path) from None
     if arr.size == 0:
-        return np.zeros((0, 2))
-    if arr.ndim != 2 or arr.shape[1] != 2 or not np.isfinite(arr).all():
-        raise InputError(f"{where}: expected a list of finite [x, y] points, got shape {arr.shape}", path)
+        return np.zeros((0, *shape))
+    if arr.shape[1:] != shape or not np.isfinite(arr).all():
+        raise InputError(f"{where}: expected {what} (finite), got shape {arr.shape}", path)
     return arr
 
 
 def _wdo_segments(value: Any, where: str, path: str) -> np.ndarray:
     """Merger W/D/O: a flat list of triplets (left point, right point, (bottom z, top z));
     the official script also accepts plain pairs. Returns ``[N, 2, 2]``."""
-    pts = _points(value, where, path)
+    pts = _array(value, (2,), "a list of [x, y] points", where, path)
     n = len(pts)
     if n == 0:
         return np.zeros((0, 2, 2))
@@ -183,15 +188,7 @@ def _wdo_segments(value: Any, where: str, path: str) -> np.ndarray:
 
 def _pair_segments(value: Any, where: str, path: str) -> np.ndarray:
     """Redraw W/D: a list of ``[[x0, y0], [x1, y1]]``."""
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: expected a list of [[x0, y0], [x1, y1]] segments", path) from None
-    if arr.size == 0:
-        return np.zeros((0, 2, 2))
-    if arr.ndim != 3 or arr.shape[1:] != (2, 2) or not np.isfinite(arr).all():
-        raise InputError(f"{where}: expected [[x0, y0], [x1, y1]] segments, got shape {arr.shape}", path)
-    return arr
+    return _array(value, (2, 2), "a list of [[x0, y0], [x1, y1]] segments", where, path)
 
 
 def _layout(d: Any, where: str, path: str, pairs: bool = False) -> Layout:
@@ -199,7 +196,7 @@ def _layout(d: Any, where: str, path: str, pairs: bool = False) -> Layout:
         raise InputError(f"{where}: expected an object", path)
     seg = _pair_segments if pairs else _wdo_segments
     return Layout(
-        vertices=_points(_get(d, "vertices", where, path), f"{where}/vertices", path),
+        vertices=_array(_get(d, "vertices", where, path), (2,), "a list of [x, y] points", f"{where}/vertices", path),
         doors=seg(d.get("doors", []), f"{where}/doors", path),
         openings=seg(d.get("openings", []), f"{where}/openings", path),
         windows=seg(d.get("windows", []), f"{where}/windows", path),
@@ -313,7 +310,7 @@ def rotate(points: np.ndarray, angle_deg: float) -> np.ndarray:
     return np.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]], axis=-1)
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class Camera:
     """A panorama's camera in the metric floor frame.
 
@@ -327,7 +324,7 @@ class Camera:
     height_m: float
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class FloorGeometry:
     """One floor in metres, in the redraw-aligned global frame (``row = +y`` is the top view).
 
