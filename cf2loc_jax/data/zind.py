@@ -59,6 +59,7 @@ import cv2
 import numpy as np
 
 from cf2loc_jax import floorplan as fplan
+from cf2loc_jax import geometry as G
 from cf2loc_jax.errors import InputError
 
 FRAMES = ("consistent", "official")
@@ -86,9 +87,10 @@ class Transform2D:
     scale: float
 
     def apply(self, points: np.ndarray) -> np.ndarray:
-        return rotate(np.asarray(points, dtype=np.float64), self.rotation_deg) * self.scale + np.asarray(
-            self.translation
-        )
+        """``R(rotation) p * scale + translation`` for points ``[..., 2]`` (an SE(2) pose applied to
+        the scaled points: zillow's ``Transformation2D.to_global``)."""
+        pose = np.array([*self.translation, math.radians(self.rotation_deg)])
+        return _apply(pose, np.asarray(points, dtype=np.float64) * self.scale)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -302,12 +304,10 @@ def scaled_floors(tour: Tour) -> tuple[Floor, ...]:
 # --------------------------------------------------------------------------- metric geometry
 
 
-def rotate(points: np.ndarray, angle_deg: float) -> np.ndarray:
-    """Rotate ``[..., 2]`` points by ``angle_deg`` (``[[c, -s], [s, c]]``, counter-clockwise in x-y)."""
-    a = math.radians(angle_deg)
-    c, s = math.cos(a), math.sin(a)
-    p = np.asarray(points, dtype=np.float64)
-    return np.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]], axis=-1)
+def _apply(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """:func:`cf2loc_jax.geometry.transform_points` for points of any leading shape ``[..., 2]``."""
+    pts = np.asarray(points, dtype=np.float64)
+    return G.transform_points(pose, pts.reshape(-1, 2)).reshape(pts.shape)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -352,9 +352,10 @@ def floor_geometry(floor: Floor, source: str = "merger", path: str | None = None
     if floor.scale_m is None:
         raise InputError(f"{floor.name} has no scale", path)
     scale, rot = floor.scale_m, -floor.redraw_rotation_deg
+    align = np.array([0.0, 0.0, math.radians(rot)])  # the official turn onto the redraw axes
 
     def metric(global_pts: np.ndarray) -> np.ndarray:
-        return rotate(np.asarray(global_pts, dtype=np.float64) * scale, rot)
+        return _apply(align, np.asarray(global_pts, dtype=np.float64) * scale)
 
     rooms, labels, doors, openings, windows = [], [], [], [], []
     if source == "merger":
@@ -389,7 +390,7 @@ def floor_geometry(floor: Floor, source: str = "merger", path: str | None = None
         Camera(
             pano=p,
             position_m=metric(np.asarray(p.transform.translation)),
-            heading=math.radians(90.0 - (p.transform.rotation_deg + rot)) % (2.0 * math.pi),
+            heading=float(G.wrap_angle(math.radians(90.0 - (p.transform.rotation_deg + rot)))),
             height_m=p.camera_height * p.transform.scale * scale,
         )
         for p in floor.panos
@@ -400,7 +401,7 @@ def floor_geometry(floor: Floor, source: str = "merger", path: str | None = None
 
 def view_heading(camera_heading: float, yaw_deg: float) -> float:
     """Pose ``theta`` of the view of yaw ``yaw_deg`` (official: ``heading - radians(yaw)``)."""
-    return (camera_heading - math.radians(yaw_deg)) % (2.0 * math.pi)
+    return float(G.wrap_angle(camera_heading - math.radians(yaw_deg)))
 
 
 def frame_sign(frame: str) -> float:
