@@ -1,0 +1,207 @@
+"""SE(2) kernel density over pose particles, and picking candidate modes from it.
+
+The kernel is the official one (``PoseQueryDiffusionLocalizer.select_pose_mode``): for poses in
+map pixels ``(x, y, θ)`` and a resolution in m/px,
+
+    K(a, b) = exp(-0.5 * (|a_xy - b_xy|_m² / σ_m² + wrap(a_θ - b_θ)² / σ_θ²)),
+
+with the bandwidths 0.75 m and 20° of the paper (§4.1); ``density_i = Σ_j K(p_i, p_j)`` (self
+included, unnormalised), so densities are kernel-weighted particle counts.
+
+Two ways to pick ``k`` candidates, selected by :func:`select_modes`'s ``method``:
+
+* ``"top_k"`` (official): the ``k`` particles of highest density; ``k = 1`` is the official
+  stage-1 pose (``argmax``, ties to the first particle).
+* ``"mean_shift"`` (the paper's "density local maxima"): Gaussian mean-shift from every particle
+  for a fixed number of iterations (weighted mean for ``xy``, weighted circular mean for ``θ``),
+  greedy non-maximum suppression of the end points in order of their density, and the ``k``
+  densest survivors. Fixed shapes: fewer than ``k`` modes are padded with ``valid = False``.
+
+Everything is batched over a leading query axis ``B``, vectorised and ``jit``-able.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from cf2loc_jax.geometry import angle_diff, wrap_angle
+
+SIGMA_M = 0.75  # spatial bandwidth, metres (paper §4.1, official diffusion_mode_sigma_m)
+SIGMA_DEG = 20.0  # angular bandwidth, degrees (paper §4.1, official diffusion_mode_sigma_deg)
+MIN_BANDWIDTH_SQ = 1e-6  # official guard: squared bandwidths are clamped to at least this
+NUM_MODES = 1  # K (paper §4.3: K = 1 suffices; official --top-k default)
+# Not given in the paper (it only says "density local maxima"): our defaults.
+MEAN_SHIFT_ITERS = 10  # Gaussian mean-shift contracts a cluster of spread s by s²/(s²+σ²) per step
+NMS_RADIUS_M = SIGMA_M  # two KDE maxima cannot be closer than about 2σ, so 1σ only merges
+NMS_RADIUS_DEG = SIGMA_DEG  # end points of the same maximum
+MODE_METHODS = ("top_k", "mean_shift")
+
+
+class Modes(NamedTuple):
+    """Candidate modes, best first: poses ``[B, k, 3]`` (pixels, θ in [0, 2π)), their KDE
+    density ``[B, k]`` (same unit as :func:`kde_density`, 0 where invalid) and ``valid [B, k]``."""
+
+    poses: jax.Array
+    density: jax.Array
+    valid: jax.Array
+
+
+def _resolution(resolution: float | jax.Array, batch: int, dtype) -> jax.Array:
+    """Resolution (m/px), a scalar or one per query, as ``[B or 1, 1, 1]``."""
+    r = jnp.asarray(resolution, dtype=dtype)
+    if r.ndim == 0:
+        return r.reshape(1, 1, 1)
+    if r.shape != (batch,):
+        raise ValueError(f"resolution must be a scalar or have shape ({batch},), got {r.shape}")
+    return r.reshape(batch, 1, 1)
+
+
+def kernel_weights(
+    a: jax.Array,
+    b: jax.Array,
+    resolution: float | jax.Array,
+    sigma_m: float = SIGMA_M,
+    sigma_deg: float = SIGMA_DEG,
+) -> jax.Array:
+    """``K(a_i, b_j)`` for poses ``a [B, Na, 3]`` and ``b [B, Nb, 3]`` in pixels: ``[B, Na, Nb]``."""
+    chex.assert_rank([a, b], 3)
+    chex.assert_axis_dimension(a, 2, 3)
+    chex.assert_axis_dimension(b, 2, 3)
+    chex.assert_equal_shape_prefix([a, b], 1)
+    res = _resolution(resolution, a.shape[0], a.dtype)
+    delta_m = (a[:, :, None, :2] - b[:, None, :, :2]) * res[..., None]
+    dist_sq = jnp.sum(jnp.square(delta_m), axis=-1)
+    dtheta = angle_diff(a[:, :, None, 2], b[:, None, :, 2])
+    sigma_m_sq = jnp.maximum(jnp.square(sigma_m), MIN_BANDWIDTH_SQ)
+    sigma_t_sq = jnp.maximum(jnp.square(jnp.deg2rad(sigma_deg)), MIN_BANDWIDTH_SQ)
+    return jnp.exp(-0.5 * (dist_sq / sigma_m_sq + jnp.square(dtheta) / sigma_t_sq))
+
+
+def kde_density(
+    poses_px: jax.Array,
+    resolution: float | jax.Array,
+    sigma_m: float = SIGMA_M,
+    sigma_deg: float = SIGMA_DEG,
+) -> jax.Array:
+    """Official particle density ``Σ_j K(p_i, p_j)`` (self included) for ``[B, P, 3]``: ``[B, P]``."""
+    return jnp.sum(kernel_weights(poses_px, poses_px, resolution, sigma_m, sigma_deg), axis=-1)
+
+
+def _check_k(k: int, num_particles: int) -> None:
+    if not 1 <= k <= num_particles:
+        raise ValueError(f"k must be in [1, {num_particles}] (the particle count), got {k}")
+
+
+def select_top_k(poses: jax.Array, density: jax.Array, k: int = NUM_MODES) -> tuple[jax.Array, jax.Array]:
+    """The ``k`` densest particles, densest first (ties: lower index first, as ``torch.argmax``)."""
+    chex.assert_rank([poses, density], [3, 2])
+    chex.assert_equal_shape_prefix([poses, density], 2)
+    _check_k(k, poses.shape[1])
+    top_density, idx = jax.lax.top_k(density, k)
+    return jnp.take_along_axis(poses, idx[..., None], axis=1), top_density
+
+
+def mean_shift(
+    poses: jax.Array,
+    resolution: float | jax.Array,
+    sigma_m: float = SIGMA_M,
+    sigma_deg: float = SIGMA_DEG,
+    iters: int = MEAN_SHIFT_ITERS,
+) -> jax.Array:
+    """Move a copy of every particle uphill on the KDE for ``iters`` Gaussian mean-shift steps.
+
+    Each step replaces a point by the kernel-weighted mean of the particles around it: the
+    arithmetic mean for ``xy`` and the circular mean ``atan2(Σ w sin θ, Σ w cos θ)`` for ``θ``.
+    """
+    xy, sin_t, cos_t = poses[..., :2], jnp.sin(poses[..., 2]), jnp.cos(poses[..., 2])
+
+    def step(_, points):
+        w = kernel_weights(points, poses, resolution, sigma_m, sigma_deg)  # [B, P, P]
+        total = jnp.maximum(jnp.sum(w, axis=-1, keepdims=True), jnp.finfo(w.dtype).tiny)
+        new_xy = jnp.einsum("bij,bjc->bic", w, xy) / total
+        theta = jnp.arctan2(jnp.einsum("bij,bj->bi", w, sin_t), jnp.einsum("bij,bj->bi", w, cos_t))
+        return jnp.concatenate([new_xy, wrap_angle(theta)[..., None]], axis=-1)
+
+    return jax.lax.fori_loop(0, iters, step, poses)
+
+
+def _greedy_nms(close: jax.Array) -> jax.Array:
+    """Greedy NMS on candidates already sorted best first: ``close [P, P]`` bool -> keep ``[P]``."""
+
+    def visit(r, keep):
+        return keep.at[r].set(~jnp.any(keep & close[r]))
+
+    return jax.lax.fori_loop(0, close.shape[0], visit, jnp.zeros(close.shape[0], dtype=bool))
+
+
+def find_modes(
+    poses: jax.Array,
+    resolution: float | jax.Array,
+    sigma_m: float = SIGMA_M,
+    sigma_deg: float = SIGMA_DEG,
+    k: int = NUM_MODES,
+    iters: int = MEAN_SHIFT_ITERS,
+    nms_radius_m: float = NMS_RADIUS_M,
+    nms_radius_deg: float = NMS_RADIUS_DEG,
+) -> Modes:
+    """The ``k`` densest local maxima of the particle KDE, found by mean-shift + NMS.
+
+    Two mean-shift end points are merged (the less dense one dropped) when
+    ``(|Δxy|_m / nms_radius_m)² + (|Δθ| / nms_radius_deg)² <= 1``, so modes that differ only in
+    heading stay apart. ``density`` is the KDE (:func:`kde_density`'s unit) at each mode.
+    """
+    chex.assert_rank(poses, 3)
+    chex.assert_axis_dimension(poses, 2, 3)
+    batch, num_particles, _ = poses.shape
+    _check_k(k, num_particles)
+    peaks = mean_shift(poses, resolution, sigma_m, sigma_deg, iters)
+    density = jnp.sum(kernel_weights(peaks, poses, resolution, sigma_m, sigma_deg), axis=-1)
+
+    order = jnp.argsort(-density, axis=-1, stable=True)  # densest first, ties by index
+    peaks_sorted = jnp.take_along_axis(peaks, order[..., None], axis=1)
+    res = _resolution(resolution, batch, poses.dtype)
+    delta_m = (peaks_sorted[:, :, None, :2] - peaks_sorted[:, None, :, :2]) * res[..., None]
+    dtheta = angle_diff(peaks_sorted[:, :, None, 2], peaks_sorted[:, None, :, 2])
+    close = (
+        jnp.sum(jnp.square(delta_m), axis=-1) / jnp.square(nms_radius_m)
+        + jnp.square(dtheta) / jnp.square(math.radians(nms_radius_deg))
+    ) <= 1.0
+    keep_sorted = jax.vmap(_greedy_nms)(close)
+
+    density_sorted = jnp.take_along_axis(density, order, axis=1)
+    score = jnp.where(keep_sorted, density_sorted, -jnp.inf)
+    _, idx = jax.lax.top_k(score, k)  # the kept peaks come first, in sorted order
+    valid = jnp.take_along_axis(keep_sorted, idx, axis=1)
+    modes = jnp.take_along_axis(peaks_sorted, idx[..., None], axis=1)
+    modes = jnp.where(valid[..., None], modes, modes[:, :1])  # pad with the best mode
+    mode_density = jnp.where(valid, jnp.take_along_axis(density_sorted, idx, axis=1), 0.0)
+    return Modes(modes, mode_density, valid)
+
+
+def select_modes(
+    poses: jax.Array,
+    resolution: float | jax.Array,
+    method: str = "top_k",
+    k: int = NUM_MODES,
+    sigma_m: float = SIGMA_M,
+    sigma_deg: float = SIGMA_DEG,
+    iters: int = MEAN_SHIFT_ITERS,
+    nms_radius_m: float = NMS_RADIUS_M,
+    nms_radius_deg: float = NMS_RADIUS_DEG,
+) -> Modes:
+    """Candidate poses for the refiner by ``method`` (a config string, one of :data:`MODE_METHODS`).
+
+    ``"top_k"`` ignores ``iters`` and the NMS radii; its candidates are always valid.
+    """
+    if method == "top_k":
+        density = kde_density(poses, resolution, sigma_m, sigma_deg)
+        top_poses, top_density = select_top_k(poses, density, k)
+        return Modes(top_poses, top_density, jnp.ones(top_density.shape, dtype=bool))
+    if method == "mean_shift":
+        return find_modes(poses, resolution, sigma_m, sigma_deg, k, iters, nms_radius_m, nms_radius_deg)
+    raise ValueError(f"unknown mode selection method {method!r}; expected one of {MODE_METHODS}")
