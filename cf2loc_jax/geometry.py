@@ -49,8 +49,16 @@ def wrap_to_pi(theta: Array) -> Array:
 
 
 def angle_diff(a: Array, b: Array) -> Array:
-    """Signed smallest difference ``a - b`` in ``(-pi, pi]``."""
-    return wrap_to_pi(a - b)
+    """Signed smallest difference ``a - b`` in ``(-pi, pi]``.
+
+    The operands are wrapped to ``[0, 2*pi)`` before they are subtracted, so a broadcast
+    difference (all pairs of particles, say) needs two selects instead of a floating-point
+    modulo, which XLA evaluates slowly on the CPU.
+    """
+    xp = _xp(a, b)
+    d = wrap_angle(a) - wrap_angle(b)  # (-2*pi, 2*pi)
+    d = xp.where(d > math.pi, d - TWO_PI, d)
+    return xp.where(d <= -math.pi, d + TWO_PI, d)
 
 
 def angle_error(a: Array, b: Array) -> Array:

@@ -67,6 +67,21 @@ def test_wrap_ranges(t):
     np.testing.assert_allclose(np.cos(v), np.cos(np.float64(t)), atol=1e-9)
 
 
+@given(angle, angle)
+def test_angle_diff_is_the_wrapped_difference(a, b):
+    d = G.angle_diff(np.float64(a), np.float64(b))
+    assert -math.pi < d <= math.pi
+    np.testing.assert_allclose([np.cos(d), np.sin(d)], [np.cos(a - b), np.sin(a - b)], atol=1e-9)
+
+
+def test_angle_diff_broadcasts_in_jax():
+    a = np.random.default_rng(0).uniform(-20.0, 20.0, (64, 1)).astype(np.float32)
+    d = np.asarray(jax.jit(G.angle_diff)(a, a.T))
+    assert d.shape == (64, 64) and np.all((d > -math.pi) & (d <= math.pi))
+    np.testing.assert_allclose(np.exp(1j * d), np.exp(1j * (a - a.T).astype(np.float64)), atol=2e-5)
+    assert np.all(np.diag(d) == 0.0)
+
+
 def test_wrap_edges():
     assert G.wrap_to_pi(np.float64(math.pi)) == pytest.approx(math.pi)
     assert G.wrap_to_pi(np.float64(-math.pi)) == pytest.approx(math.pi)
