@@ -27,7 +27,7 @@ import numpy as np
 
 from cf2loc_jax.geometry import constrain_state
 
-NUM_TRAIN_STEPS = 1000  # T (paper §4.1, official diffusion_train_steps)
+NUM_TRAIN_STEPS = 1000  # T (paper, Experimental Setup; official diffusion_train_steps)
 COSINE_S = 0.008  # cosine-schedule offset s (official cosine_beta_schedule)
 BETA_MIN, BETA_MAX = 1e-5, 0.999  # official beta clip
 SQRT_ALPHA_MIN = 1e-6  # official clamp_min on sqrt(ᾱ_t) in predict_x0_pose
@@ -149,7 +149,8 @@ def ddim_sample(
 ) -> jax.Array:
     """Run the reverse process from ``x_T [B, P, 4]`` over static descending ``timesteps``.
 
-    The whole loop is one ``lax.scan`` (``denoise_fn`` is traced once); returns the final
+    The whole loop is one ``lax.scan``, so ``denoise_fn`` is traced once: anything it closes
+    over (the map keys/values of the query) is computed once for all steps. Returns the final
     constrained state ``[B, P, 4]`` (decode with :func:`cf2loc_jax.geometry.state_to_pose`).
     """
     chex.assert_rank(x_T, 3)

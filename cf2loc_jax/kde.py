@@ -5,8 +5,8 @@ map pixels ``(x, y, θ)`` and a resolution in m/px,
 
     K(a, b) = exp(-0.5 * (|a_xy - b_xy|_m² / σ_m² + wrap(a_θ - b_θ)² / σ_θ²)),
 
-with the bandwidths 0.75 m and 20° of the paper (§4.1); ``density_i = Σ_j K(p_i, p_j)`` (self
-included, unnormalised), so densities are kernel-weighted particle counts.
+with the paper's bandwidths (Experimental Setup: 0.75 m, 20°); ``density_i = Σ_j K(p_i, p_j)``
+(self included, unnormalised), so densities are kernel-weighted particle counts.
 
 Two ways to pick ``k`` candidates, selected by :func:`select_modes`'s ``method``:
 
@@ -22,7 +22,6 @@ Everything is batched over a leading query axis ``B``, vectorised and ``jit``-ab
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import chex
@@ -31,14 +30,16 @@ import jax.numpy as jnp
 
 from cf2loc_jax.geometry import angle_diff, wrap_angle
 
-SIGMA_M = 0.75  # spatial bandwidth, metres (paper §4.1, official diffusion_mode_sigma_m)
-SIGMA_DEG = 20.0  # angular bandwidth, degrees (paper §4.1, official diffusion_mode_sigma_deg)
+SIGMA_M = 0.75  # spatial bandwidth, metres (paper, Experimental Setup; official diffusion_mode_sigma_m)
+SIGMA_DEG = 20.0  # angular bandwidth, degrees (paper, Experimental Setup; official diffusion_mode_sigma_deg)
 MIN_BANDWIDTH_SQ = 1e-6  # official guard: squared bandwidths are clamped to at least this
-NUM_MODES = 1  # K (paper §4.3: K = 1 suffices; official --top-k default)
+NUM_MODES = 1  # K (paper, Parametric Studies: K = 1 suffices; official --top-k default)
 # Not given in the paper (it only says "density local maxima"): our defaults.
 MEAN_SHIFT_ITERS = 10  # Gaussian mean-shift contracts a cluster of spread s by s²/(s²+σ²) per step
-NMS_RADIUS_M = SIGMA_M  # two KDE maxima cannot be closer than about 2σ, so 1σ only merges
-NMS_RADIUS_DEG = SIGMA_DEG  # end points of the same maximum
+# Two equal kernels give two maxima only when more than 2σ apart, so a 1σ radius merges the
+# mean-shift end points of one maximum and keeps distinct maxima apart.
+NMS_RADIUS_M = SIGMA_M
+NMS_RADIUS_DEG = SIGMA_DEG
 MODE_METHODS = ("top_k", "mean_shift")
 
 
@@ -61,6 +62,21 @@ def _resolution(resolution: float | jax.Array, batch: int, dtype) -> jax.Array:
     return r.reshape(batch, 1, 1)
 
 
+def _pairwise(a: jax.Array, b: jax.Array, resolution: float | jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Squared distances in metres and wrapped heading differences of all pairs: ``[B, Na, Nb]``.
+
+    ``x`` and ``y`` are differenced separately: a reduction over a size-2 axis is slow in XLA.
+    """
+    chex.assert_rank([a, b], 3)
+    chex.assert_axis_dimension(a, 2, 3)
+    chex.assert_axis_dimension(b, 2, 3)
+    chex.assert_equal_shape_prefix([a, b], 1)
+    res = _resolution(resolution, a.shape[0], a.dtype)
+    dx = (a[:, :, None, 0] - b[:, None, :, 0]) * res
+    dy = (a[:, :, None, 1] - b[:, None, :, 1]) * res
+    return dx * dx + dy * dy, angle_diff(a[:, :, None, 2], b[:, None, :, 2])
+
+
 def kernel_weights(
     a: jax.Array,
     b: jax.Array,
@@ -69,14 +85,7 @@ def kernel_weights(
     sigma_deg: float = SIGMA_DEG,
 ) -> jax.Array:
     """``K(a_i, b_j)`` for poses ``a [B, Na, 3]`` and ``b [B, Nb, 3]`` in pixels: ``[B, Na, Nb]``."""
-    chex.assert_rank([a, b], 3)
-    chex.assert_axis_dimension(a, 2, 3)
-    chex.assert_axis_dimension(b, 2, 3)
-    chex.assert_equal_shape_prefix([a, b], 1)
-    res = _resolution(resolution, a.shape[0], a.dtype)
-    delta_m = (a[:, :, None, :2] - b[:, None, :, :2]) * res[..., None]
-    dist_sq = jnp.sum(jnp.square(delta_m), axis=-1)
-    dtheta = angle_diff(a[:, :, None, 2], b[:, None, :, 2])
+    dist_sq, dtheta = _pairwise(a, b, resolution)
     sigma_m_sq = jnp.maximum(jnp.square(sigma_m), MIN_BANDWIDTH_SQ)
     sigma_t_sq = jnp.maximum(jnp.square(jnp.deg2rad(sigma_deg)), MIN_BANDWIDTH_SQ)
     return jnp.exp(-0.5 * (dist_sq / sigma_m_sq + jnp.square(dtheta) / sigma_t_sq))
@@ -118,14 +127,15 @@ def mean_shift(
     Each step replaces a point by the kernel-weighted mean of the particles around it: the
     arithmetic mean for ``xy`` and the circular mean ``atan2(Σ w sin θ, Σ w cos θ)`` for ``θ``.
     """
-    xy, sin_t, cos_t = poses[..., :2], jnp.sin(poses[..., 2]), jnp.cos(poses[..., 2])
+    # Everything the weighted means need, so one matmul per step: [x, y, sin θ, cos θ].
+    features = jnp.stack([poses[..., 0], poses[..., 1], jnp.sin(poses[..., 2]), jnp.cos(poses[..., 2])], -1)
 
     def step(_, points):
         w = kernel_weights(points, poses, resolution, sigma_m, sigma_deg)  # [B, P, P]
         total = jnp.maximum(jnp.sum(w, axis=-1, keepdims=True), jnp.finfo(w.dtype).tiny)
-        new_xy = jnp.einsum("bij,bjc->bic", w, xy) / total
-        theta = jnp.arctan2(jnp.einsum("bij,bj->bi", w, sin_t), jnp.einsum("bij,bj->bi", w, cos_t))
-        return jnp.concatenate([new_xy, wrap_angle(theta)[..., None]], axis=-1)
+        sums = jnp.einsum("bij,bjc->bic", w, features)
+        theta = wrap_angle(jnp.arctan2(sums[..., 2], sums[..., 3]))
+        return jnp.concatenate([sums[..., :2] / total, theta[..., None]], axis=-1)
 
     return jax.lax.fori_loop(0, iters, step, poses)
 
@@ -157,20 +167,14 @@ def find_modes(
     """
     chex.assert_rank(poses, 3)
     chex.assert_axis_dimension(poses, 2, 3)
-    batch, num_particles, _ = poses.shape
-    _check_k(k, num_particles)
+    _check_k(k, poses.shape[1])
     peaks = mean_shift(poses, resolution, sigma_m, sigma_deg, iters)
     density = jnp.sum(kernel_weights(peaks, poses, resolution, sigma_m, sigma_deg), axis=-1)
 
     order = jnp.argsort(-density, axis=-1, stable=True)  # densest first, ties by index
     peaks_sorted = jnp.take_along_axis(peaks, order[..., None], axis=1)
-    res = _resolution(resolution, batch, poses.dtype)
-    delta_m = (peaks_sorted[:, :, None, :2] - peaks_sorted[:, None, :, :2]) * res[..., None]
-    dtheta = angle_diff(peaks_sorted[:, :, None, 2], peaks_sorted[:, None, :, 2])
-    close = (
-        jnp.sum(jnp.square(delta_m), axis=-1) / jnp.square(nms_radius_m)
-        + jnp.square(dtheta) / jnp.square(math.radians(nms_radius_deg))
-    ) <= 1.0
+    dist_sq, dtheta = _pairwise(peaks_sorted, peaks_sorted, resolution)
+    close = dist_sq / jnp.square(nms_radius_m) + jnp.square(dtheta / jnp.deg2rad(nms_radius_deg)) <= 1.0
     keep_sorted = jax.vmap(_greedy_nms)(close)
 
     density_sorted = jnp.take_along_axis(density, order, axis=1)

@@ -30,7 +30,8 @@ def _states(seed, shape):
     """Random valid (constrained) float32 states for poses on a 300 x 200 map."""
     rng = np.random.default_rng(seed)
     wh = np.array([300.0, 200.0], np.float32)
-    poses = np.concatenate([rng.uniform(0, 1, shape + (2,)) * wh, rng.uniform(0, 2 * math.pi, shape + (1,))], -1)
+    xy = rng.uniform(0, 1, shape + (2,)) * wh
+    poses = np.concatenate([xy, rng.uniform(0, 2 * math.pi, shape + (1,))], -1)
     return G.pose_to_state(poses.astype(np.float32), wh)
 
 
@@ -72,10 +73,12 @@ def test_schedule_and_timesteps_equal_torch(schedule):
     np.testing.assert_allclose(
         schedule.sqrt_one_minus_alphas_cumprod, (1.0 - alphas_cumprod).sqrt().numpy(), rtol=1.2e-7
     )
-    for num_train in (T, 100, 10):
+    # Small T exercise torch's two-sided linspace formula (e.g. T=5, n=29 differs from start + i*step).
+    for num_train in [T, 100, *range(1, 51)]:
         for n in range(1, 51):
             theirs = torch.unique_consecutive(torch.linspace(num_train - 1, 0, n).long()).numpy()
-            np.testing.assert_array_equal(D.ddim_timesteps(num_train, n), theirs, err_msg=f"T={num_train} n={n}")
+            ours = D.ddim_timesteps(num_train, n)
+            np.testing.assert_array_equal(ours, theirs, err_msg=f"T={num_train} n={n}")
 
 
 def test_ddim_timesteps():
@@ -115,6 +118,10 @@ def test_predict_x0_constrains(schedule):
     out = D.predict_x0(schedule, x_t, jnp.array([[0]]), jnp.zeros_like(x_t))
     np.testing.assert_allclose(out[0, 0, :2], [1.0, -1.0])
     np.testing.assert_allclose(out[0, 0, 2:], [0.6, 0.8], rtol=1e-6)
+    # sqrt(alpha_bar) is clamped to at least 1e-6 (never binds for the cosine schedule).
+    zero = D.Schedule(*(np.zeros(1, np.float32) for _ in range(4)))
+    out = D.predict_x0(zero, jnp.array([[[3e-7, -3e-7, 0.0, -1e-7]]]), jnp.array([[0]]), jnp.zeros((1, 1, 4)))
+    np.testing.assert_allclose(out[0, 0], [0.3, -0.3, 0.0, -1.0], rtol=1e-6)
 
 
 # ------------------------------------------------------------------------------ sampler
@@ -133,7 +140,9 @@ def _oracle(schedule, x0):
 
 def _toy_denoiser(x, t):
     """A fixed nonlinear function of state and timestep (stands in for the network)."""
-    w = jnp.array([[0.5, -0.3, 0.2, 0.1], [0.1, 0.4, -0.2, 0.3], [-0.2, 0.1, 0.6, -0.4], [0.3, 0.2, 0.1, 0.5]])
+    w = jnp.array(
+        [[0.5, -0.3, 0.2, 0.1], [0.1, 0.4, -0.2, 0.3], [-0.2, 0.1, 0.6, -0.4], [0.3, 0.2, 0.1, 0.5]]
+    )
     return jnp.tanh(x @ w + (t[..., None] / T) * jnp.array([0.5, -0.5, 1.0, -1.0]))
 
 
@@ -179,26 +188,6 @@ def test_sample_states_is_deterministic_for_a_key(schedule):
     np.testing.assert_allclose(jnp.linalg.norm(a[..., 2:], axis=-1), 1.0, rtol=1e-6)  # constrained
 
 
-# ------------------------------------------------------------------------------ training
-
-
-def test_training_targets_checks_schedule_length(schedule):
-    with pytest.raises(ValueError):
-        D.training_targets(jax.random.PRNGKey(0), jnp.zeros((1, 4)), num_train_steps=100, schedule=schedule)
-
-
-def test_diffusion_loss():
-    noise = _normal(9, (3, 8, 4))
-    pred = noise + np.array([0.1, 0.2, 0.3, 0.4], np.float32)
-    xy, th = (0.01 + 0.04) / 2, (0.09 + 0.16) / 2
-    loss = jax.jit(D.diffusion_loss)
-    np.testing.assert_allclose(loss(pred, noise, 1.0), xy + th, rtol=1e-4)
-    np.testing.assert_allclose(loss(pred, noise, 2.5), xy + 2.5 * th, rtol=1e-4)
-    terms = jax.jit(D.diffusion_loss_terms)(pred, noise)
-    np.testing.assert_allclose([terms["xy_noise_loss"], terms["theta_noise_loss"]], [xy, th], rtol=1e-4)
-    assert float(loss(noise, noise, 1.0)) == 0.0
-
-
 class JitAgreesTest(chex.TestCase):
     """The sampler gives the same numbers with and without ``jit``."""
 
@@ -209,6 +198,9 @@ class JitAgreesTest(chex.TestCase):
         timesteps = D.ddim_timesteps(T, 10)
         sample = self.variant(lambda x: D.ddim_sample(_toy_denoiser, schedule, x, timesteps))
         np.testing.assert_allclose(sample(x_T), _numpy_ddim(schedule, x_T, timesteps), atol=1e-5)
+
+
+# ------------------------------------------------------------------------------ training
 
 
 def test_training_targets():
@@ -229,3 +221,20 @@ def test_training_targets():
     sa = np.asarray(schedule.sqrt_alphas_cumprod)[t][..., None]
     s1 = np.asarray(schedule.sqrt_one_minus_alphas_cumprod)[t][..., None]
     np.testing.assert_allclose(x_t, sa * x0[:, None] + s1 * noise, atol=1e-6)
+
+
+def test_training_targets_checks_schedule_length(schedule):
+    with pytest.raises(ValueError):
+        D.training_targets(jax.random.PRNGKey(0), jnp.zeros((1, 4)), num_train_steps=100, schedule=schedule)
+
+
+def test_diffusion_loss():
+    noise = _normal(9, (3, 8, 4))
+    pred = noise + np.array([0.1, 0.2, 0.3, 0.4], np.float32)
+    xy, th = (0.01 + 0.04) / 2, (0.09 + 0.16) / 2
+    loss = jax.jit(D.diffusion_loss)
+    np.testing.assert_allclose(loss(pred, noise, 1.0), xy + th, rtol=1e-4)
+    np.testing.assert_allclose(loss(pred, noise, 2.5), xy + 2.5 * th, rtol=1e-4)
+    terms = jax.jit(D.diffusion_loss_terms)(pred, noise)
+    np.testing.assert_allclose([terms["xy_noise_loss"], terms["theta_noise_loss"]], [xy, th], rtol=1e-4)
+    assert float(loss(noise, noise, 1.0)) == 0.0

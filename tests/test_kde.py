@@ -71,7 +71,8 @@ def test_density_matches_official_formula():
     density = density_of(poses, res)
     chex.assert_shape(density, (2, 16))
     for b in range(2):
-        np.testing.assert_allclose(density[b], _reference_density(poses[b].astype(np.float64), res[b]), rtol=2e-5)
+        reference = _reference_density(poses[b].astype(np.float64), res[b])
+        np.testing.assert_allclose(density[b], reference, rtol=2e-5)
     # Self included: a lone particle has density 1; headings across the wrap are close.
     lone = np.array([[[0.0, 0.0, 0.01], [0.0, 0.0, 2 * math.pi - 0.01], [5000.0, 0.0, 1.0]]], np.float32)
     expected = 1.0 + math.exp(-0.5 * (0.02 / math.radians(20.0)) ** 2)
@@ -127,7 +128,8 @@ def test_modes_are_local_maxima(three_modes):
 
 
 def test_nms_radius_merges_modes():
-    two = _mixture(3, [(0.6, 100.0, 100.0, 1.0, 0.1, 3.0), (0.4, 225.0, 100.0, 1.0, 0.1, 3.0)])[None]  # 2.5 m apart
+    # Two clusters 2.5 m apart with the same heading.
+    two = _mixture(3, [(0.6, 100.0, 100.0, 1.0, 0.1, 3.0), (0.4, 225.0, 100.0, 1.0, 0.1, 3.0)])[None]
     apart = select(two, RES, method="mean_shift", k=K)
     np.testing.assert_array_equal(apart.valid[0], [True, True, False, False, False])
     merged = select(two, RES, method="mean_shift", k=K, nms_radius_m=3.0)
@@ -136,7 +138,8 @@ def test_nms_radius_merges_modes():
 
 
 def test_batch_matches_single_queries():
-    components = [THREE_MODES, [(0.7, 50.0, 60.0, 6.0, 0.3, 8.0), (0.3, 300.0, 60.0, 0.5, 0.3, 8.0)], THREE_MODES[::-1]]
+    wrapped_pair = [(0.7, 50.0, 60.0, 6.0, 0.3, 8.0), (0.3, 300.0, 60.0, 0.5, 0.3, 8.0)]
+    components = [THREE_MODES, wrapped_pair, THREE_MODES[::-1]]
     poses = np.stack([_mixture(10 + b, c) for b, c in enumerate(components)])
     res = np.array([0.02, 0.01, 0.02], np.float32)
     for method in kde.MODE_METHODS:
