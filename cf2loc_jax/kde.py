@@ -140,13 +140,35 @@ def mean_shift(
     return jax.lax.fori_loop(0, iters, step, poses)
 
 
-def _greedy_nms(close: jax.Array) -> jax.Array:
-    """Greedy NMS on candidates already sorted best first: ``close [P, P]`` bool -> keep ``[P]``."""
+def _nms_top_k(
+    peaks: jax.Array,
+    density: jax.Array,
+    resolution: float | jax.Array,
+    k: int,
+    radius_m: float,
+    radius_deg: float,
+) -> Modes:
+    """Greedy non-maximum suppression, stopped after ``k`` survivors.
 
-    def visit(r, keep):
-        return keep.at[r].set(~jnp.any(keep & close[r]))
+    Each of ``k`` rounds takes the densest end point left (ties: lowest index) and drops every
+    end point within the NMS radius of it, itself included: the same survivors, in the same
+    order, as visiting all end points by decreasing density and keeping those far from every
+    kept one, but with ``k`` rounds instead of a sort and ``P`` rounds.
+    """
 
-    return jax.lax.fori_loop(0, close.shape[0], visit, jnp.zeros(close.shape[0], dtype=bool))
+    def pick(score, _):
+        i = jnp.argmax(score, axis=-1)[:, None]  # [B, 1]
+        best = jnp.take_along_axis(score, i, axis=1)[:, 0]
+        chosen = jnp.take_along_axis(peaks, i[..., None], axis=1)  # [B, 1, 3]
+        dist_sq, dtheta = (v[:, 0] for v in _pairwise(chosen, peaks, resolution))
+        close = dist_sq / jnp.square(radius_m) + jnp.square(dtheta / jnp.deg2rad(radius_deg)) <= 1.0
+        valid = best > -jnp.inf
+        return jnp.where(close, -jnp.inf, score), (chosen[:, 0], jnp.where(valid, best, 0.0), valid)
+
+    _, (modes, mode_density, valid) = jax.lax.scan(pick, density, length=k)
+    modes, mode_density, valid = (jnp.swapaxes(v, 0, 1) for v in (modes, mode_density, valid))
+    modes = jnp.where(valid[..., None], modes, modes[:, :1])  # pad with the best mode
+    return Modes(modes, mode_density, valid)
 
 
 def find_modes(
@@ -170,21 +192,7 @@ def find_modes(
     _check_k(k, poses.shape[1])
     peaks = mean_shift(poses, resolution, sigma_m, sigma_deg, iters)
     density = jnp.sum(kernel_weights(peaks, poses, resolution, sigma_m, sigma_deg), axis=-1)
-
-    order = jnp.argsort(-density, axis=-1, stable=True)  # densest first, ties by index
-    peaks_sorted = jnp.take_along_axis(peaks, order[..., None], axis=1)
-    dist_sq, dtheta = _pairwise(peaks_sorted, peaks_sorted, resolution)
-    close = dist_sq / jnp.square(nms_radius_m) + jnp.square(dtheta / jnp.deg2rad(nms_radius_deg)) <= 1.0
-    keep_sorted = jax.vmap(_greedy_nms)(close)
-
-    density_sorted = jnp.take_along_axis(density, order, axis=1)
-    score = jnp.where(keep_sorted, density_sorted, -jnp.inf)
-    _, idx = jax.lax.top_k(score, k)  # the kept peaks come first, in sorted order
-    valid = jnp.take_along_axis(keep_sorted, idx, axis=1)
-    modes = jnp.take_along_axis(peaks_sorted, idx[..., None], axis=1)
-    modes = jnp.where(valid[..., None], modes, modes[:, :1])  # pad with the best mode
-    mode_density = jnp.where(valid, jnp.take_along_axis(density_sorted, idx, axis=1), 0.0)
-    return Modes(modes, mode_density, valid)
+    return _nms_top_k(peaks, density, resolution, k, nms_radius_m, nms_radius_deg)
 
 
 def select_modes(
