@@ -13,8 +13,14 @@ from cf2loc_jax import kde
 RES = 0.02  # m/px (S3D)
 P = 64
 K = 5
-# Jitted once per module; tests share shapes so the compiled programs are reused.
-select = jax.jit(kde.select_modes, static_argnames=("method", "k"))
+# Jitted once per module; tests share shapes and call signatures so compiled programs are reused.
+_select = jax.jit(kde.select_modes, static_argnames=("method", "k"))
+
+
+def select(poses, res, method, k=K, nms_radius_m=kde.NMS_RADIUS_M):
+    return _select(poses, res, method=method, k=k, nms_radius_m=nms_radius_m)
+
+
 density_of = jax.jit(kde.kde_density)
 kernel = jax.jit(kde.kernel_weights)
 
@@ -146,7 +152,7 @@ def test_batch_matches_single_queries():
         batched = select(poses, res, method=method, k=K)
         chex.assert_shape(batched.poses, (3, K, 3))
         for b in range(3):
-            single = select(poses[b : b + 1], res[b], method=method, k=K)
+            single = select(poses[b : b + 1], float(res[b]), method=method)
             for u, v in zip(batched, single):
                 np.testing.assert_allclose(u[b : b + 1], v, rtol=1e-5, atol=1e-4)
 
@@ -168,5 +174,5 @@ class JitAgreesTest(chex.TestCase):
         poses = _mixture(4, THREE_MODES)[None]
         for method in kde.MODE_METHODS:
             fn = self.variant(lambda p, method=method: kde.select_modes(p, RES, method=method, k=K))
-            for u, v in zip(fn(poses), select(poses, RES, method=method, k=K)):
+            for u, v in zip(fn(poses), select(poses, RES, method=method)):
                 np.testing.assert_allclose(u, v, rtol=1e-6, atol=1e-4)
