@@ -1,0 +1,16 @@
+"""The synthetic world: procedural houses, a renderer, and a writer in the S3D F3Loc layout.
+
+``python -m cf2loc_jax.synthetic --out DIR --scenes N --views-per-scene M`` writes a dataset;
+:func:`render_view` renders photos in any :class:`~cf2loc_jax.floorplan.Floorplan`.
+"""
+
+from cf2loc_jax.synthetic.houses import PRESETS, House, HouseConfig, generate_house, house_from_floorplan
+from cf2loc_jax.synthetic.poses import PoseConfig, sample_poses
+from cf2loc_jax.synthetic.render import Camera, SceneGeometry, View, ViewConditions, ViewConfig, render_view
+from cf2loc_jax.synthetic.writer import DatasetSpec, make_scene, write_dataset
+
+__all__ = [
+    "PRESETS", "House", "HouseConfig", "generate_house", "house_from_floorplan", "PoseConfig", "sample_poses",
+    "Camera", "SceneGeometry", "View", "ViewConditions", "ViewConfig", "render_view", "DatasetSpec",
+    "make_scene", "write_dataset",
+]

@@ -1,0 +1,205 @@
+"""Write synthetic datasets in the Structured3D F3Loc layout (REFERENCE.md §2).
+
+::
+
+    OUT/split.yaml                  train / val / test lists of scene_XXXXX (contiguous, like S3D)
+    OUT/generator.json              the command's settings (seed, sizes, configs)
+    OUT/scene_XXXXX/imgs/NNN.png    RGB photos
+    OUT/scene_XXXXX/map.png         walls 0 on 255, 1-px lines, 0.02 m/px
+    OUT/scene_XXXXX/floorplan_semantic.png   SemRayLoc colours, same raster as map.png
+    OUT/scene_XXXXX/poses_map.txt   x_px y_px theta roll pitch   (one line per image)
+    OUT/scene_XXXXX/depth40.txt     40 floorplan z-depths (m) per image: F3Loc's rays on map.png
+    OUT/scene_XXXXX/semantic40.txt  40 ray labels per image (1 wall, 2 door, 3 window)
+    OUT/scene_XXXXX/scene.json      vector floorplan (schema of cf2loc_jax.floorplan) + furniture,
+                                    materials, symmetry and per-view camera conditions
+
+Scene ``i`` is a pure function of (seed, i, settings): its random stream is
+``SeedSequence(seed, spawn_key=(i,))``, so the files are byte-identical for any ``--workers``.
+Everything is written into a temporary sibling folder that is renamed to ``OUT`` at the end.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import shutil
+import tempfile
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from cf2loc_jax import rays
+from cf2loc_jax.errors import InputError
+from cf2loc_jax.floorplan import render_gray, render_semantic
+from cf2loc_jax.synthetic.houses import House, HouseConfig, generate_house
+from cf2loc_jax.synthetic.poses import PoseConfig, sample_poses
+from cf2loc_jax.synthetic.render import Camera, SceneGeometry, ViewConfig, render_view
+
+SCENE_FORMAT = "cf2loc-synthetic-scene"
+# Structured3D's split: scenes 0-2999 train, 3000-3249 val, 3250-3499 test.
+S3D_VAL_FRACTION = 250 / 3500
+S3D_TEST_FRACTION = 250 / 3500
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetSpec:
+    """Everything that determines a dataset's bytes."""
+
+    scenes: int
+    views_per_scene: int
+    seed: int = 0
+    camera: Camera = Camera()
+    house: HouseConfig = HouseConfig()
+    view: ViewConfig = ViewConfig()
+    poses: PoseConfig = PoseConfig()
+    val_fraction: float = S3D_VAL_FRACTION
+    test_fraction: float = S3D_TEST_FRACTION
+
+    def check(self) -> "DatasetSpec":
+        if self.scenes < 1:
+            raise InputError(f"--scenes must be >= 1, got {self.scenes}")
+        if self.views_per_scene < 1:
+            raise InputError(f"--views-per-scene must be >= 1, got {self.views_per_scene}")
+        if self.camera.height_px < 8 or self.camera.width_px < 8:
+            raise InputError(f"--image-size must be at least 8 x 8, got {self.camera.height_px} {self.camera.width_px}")
+        if not 1.0 <= self.camera.fov_deg <= 170.0:
+            raise InputError(f"--fov must lie in [1, 170] degrees, got {self.camera.fov_deg}")
+        if self.seed < 0:
+            raise InputError(f"--seed must be >= 0, got {self.seed}")
+        for name, v in (("val", self.val_fraction), ("test", self.test_fraction)):
+            if not 0.0 <= v < 1.0:
+                raise InputError(f"--{name}-fraction must lie in [0, 1), got {v}")
+        if self.val_fraction + self.test_fraction >= 1.0:
+            raise InputError("--val-fraction + --test-fraction must be below 1")
+        self.house.check()
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def split_scenes(n: int, val_fraction: float, test_fraction: float) -> dict[str, list[str]]:
+    """Contiguous train / val / test ranges (Structured3D style); val and test get at least
+    one scene each when there are three or more, and test gets one when there are two."""
+    n_test = max(1 if n >= 2 and test_fraction > 0 else 0, int(round(n * test_fraction)))
+    n_val = max(1 if n >= 3 and val_fraction > 0 else 0, int(round(n * val_fraction)))
+    n_train = max(0, n - n_val - n_test)
+    names = [scene_name(i) for i in range(n)]
+    return {"train": names[:n_train], "val": names[n_train:n_train + n_val], "test": names[n_train + n_val:]}
+
+
+def scene_name(i: int) -> str:
+    return f"scene_{i:05d}"
+
+
+def scene_rng(seed: int, index: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,)))
+
+
+def make_scene(spec: DatasetSpec, index: int):
+    """(house, poses [V, 5] (x_px, y_px, theta, roll, pitch), views, conditions) of scene ``index``."""
+    rng = scene_rng(spec.seed, index)
+    house = generate_house(rng, spec.house)
+    geo = SceneGeometry(house)
+    poses = sample_poses(geo, spec.views_per_scene, rng, spec.poses, spec.camera.fov_deg)
+    conds = [spec.view.sample(rng) for _ in range(spec.views_per_scene)]
+    views = [render_view(geo, p, spec.camera, c) for p, c in zip(poses, conds)]
+    full = np.concatenate([poses, [[c.roll, c.pitch] for c in conds]], axis=1)
+    return house, full, views, conds
+
+
+def _lines(rows: np.ndarray, fmt: str) -> str:
+    return "".join(" ".join(format(v, fmt) for v in row) + "\n" for row in rows)
+
+
+def write_scene(folder: str, house: House, poses: np.ndarray, views, conds, spec: DatasetSpec, index: int) -> None:
+    """Write one scene folder (the folder must not exist yet)."""
+    os.makedirs(os.path.join(folder, "imgs"))
+    for i, v in enumerate(views):
+        if not cv2.imwrite(os.path.join(folder, "imgs", f"{i:03d}.png"), v.rgb[..., ::-1], PNG_PARAMS):
+            raise OSError(f"cannot write images into {folder}")
+    gray = render_gray(house.floorplan)
+    cv2.imwrite(os.path.join(folder, "map.png"), gray)
+    cv2.imwrite(os.path.join(folder, "floorplan_semantic.png"), render_semantic(house.floorplan)[..., ::-1])
+    pose_text = _lines(poses, ".6f")
+    with open(os.path.join(folder, "poses_map.txt"), "w") as f:
+        f.write(pose_text)
+    # depth40 exactly as F3Loc's s3d/process/get_ray_s3d.py makes it: rays cast on map.png from
+    # the poses as written.
+    written = np.array([[float(v) for v in line.split()[:3]] for line in pose_text.splitlines()])
+    depth = rays.depth_columns(gray, written, house.floorplan.resolution, fov_deg=spec.camera.fov_deg)
+    with open(os.path.join(folder, "depth40.txt"), "w") as f:
+        f.write(_lines(depth, ".6f"))
+    with open(os.path.join(folder, "semantic40.txt"), "w") as f:
+        f.write(_lines(np.stack([v.labels40 for v in views]), "d"))
+    scene: dict[str, Any] = {"format": SCENE_FORMAT, "version": 1}
+    scene.update(house.to_dict())
+    scene["camera"] = dataclasses.asdict(spec.camera)
+    scene["views"] = [dataclasses.asdict(c) for c in conds]
+    scene["generator"] = {"seed": spec.seed, "scene_index": index}
+    with open(os.path.join(folder, "scene.json"), "w") as f:
+        json.dump(scene, f, indent=1)
+        f.write("\n")
+
+
+def _scene_job(args) -> int:
+    spec, index, root = args
+    cv2.setNumThreads(1)
+    house, poses, views, conds = make_scene(spec, index)
+    write_scene(os.path.join(root, scene_name(index)), house, poses, views, conds, spec, index)
+    return len(views)
+
+
+def _check_out(out: str, overwrite: bool) -> None:
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise InputError("exists and is not a folder", out)
+    if os.path.isdir(out) and os.listdir(out) and not overwrite:
+        raise InputError("exists and is not empty (pass --overwrite to replace it)", out)
+    parent = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(parent):
+        raise InputError("parent folder does not exist", parent)
+
+
+def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, overwrite: bool = False,
+                  progress: bool = True) -> dict:
+    """Generate and write a whole dataset; returns a summary dict."""
+    out = os.fspath(out)
+    spec.check()
+    if workers < 1:
+        raise InputError(f"--workers must be >= 1, got {workers}")
+    _check_out(out, overwrite)
+    parent = os.path.dirname(os.path.abspath(out))
+    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(os.path.abspath(out))}.tmp-", dir=parent)
+    try:
+        splits = split_scenes(spec.scenes, spec.val_fraction, spec.test_fraction)
+        jobs = [(spec, i, tmp) for i in range(spec.scenes)]
+        bar = tqdm(total=spec.scenes * spec.views_per_scene, unit="img", desc="synthetic", disable=not progress)
+        if workers == 1:
+            for job in jobs:
+                bar.update(_scene_job(job))
+        else:
+            with mp.get_context("spawn").Pool(min(workers, spec.scenes)) as pool:
+                for n in pool.imap_unordered(_scene_job, jobs):
+                    bar.update(n)
+        bar.close()
+        with open(os.path.join(tmp, "split.yaml"), "w") as f:
+            for name in ("train", "val", "test"):
+                f.write(f"{name}:\n" if splits[name] else f"{name}: []\n")
+                f.writelines(f"- {s}\n" for s in splits[name])
+        with open(os.path.join(tmp, "generator.json"), "w") as f:
+            json.dump({"format": "cf2loc-synthetic-dataset", "version": 1, "spec": spec.to_dict()}, f, indent=1)
+            f.write("\n")
+        if os.path.isdir(out):
+            shutil.rmtree(out)
+        os.rename(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return {"out": out, "scenes": spec.scenes, "images": spec.scenes * spec.views_per_scene,
+            "splits": {k: len(v) for k, v in splits.items()}}
+

@@ -1,0 +1,379 @@
+"""The synthetic world: houses, renderer, S3D-layout writer and its CLI."""
+
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from cf2loc_jax import floorplan as F
+from cf2loc_jax import rays
+from cf2loc_jax.synthetic import houses as H
+from cf2loc_jax.synthetic import render as R
+from cf2loc_jax.synthetic import writer as W
+from cf2loc_jax.synthetic.poses import PoseConfig, sample_poses, valid_positions
+
+TINY = R.Camera(height_px=48, width_px=80)
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _spec(**kw):
+    base = dict(scenes=3, views_per_scene=4, seed=3, camera=TINY, house=H.PRESETS["small"])
+    base.update(kw)
+    return W.DatasetSpec(**base)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "ds"
+    W.write_dataset(out, _spec(), workers=1, progress=False)
+    return out
+
+
+def _scenes(root):
+    return sorted(p for p in os.listdir(root) if p.startswith("scene_"))
+
+
+# --------------------------------------------------------------------------- houses
+
+
+@pytest.fixture(scope="module")
+def houses():
+    rng = np.random.default_rng(11)
+    return [H.generate_house(rng) for _ in range(14)]
+
+
+def test_houses_are_valid_and_plausible(houses):
+    cfg = H.HouseConfig()
+    for h in houses:
+        fp = h.floorplan.validate()
+        assert 2 <= len(fp.rooms) <= cfg.max_rooms
+        assert fp.resolution == 0.02 and 0.09 <= fp.wall_thickness <= 0.21
+        widths = np.hypot(*(fp.doors[:, 1] - fp.doors[:, 0]).T)
+        assert np.all((widths >= 0.69) & (widths <= 1.01))
+        assert len(fp.doors) >= len(fp.rooms) - 1  # connected
+        for poly, label in zip(fp.rooms, fp.room_labels):
+            ext = poly.max(0) - poly.min(0)
+            if label != "corridor":
+                assert ext.min() >= cfg.room_side_m[0] - fp.wall_thickness - 1e-6
+                assert ext.max() <= cfg.room_side_m[1] * 1.2 + 1e-6
+        assert len(h.furniture) == len(h.furniture_height) == len(h.appearance.furniture)
+    kinds = {h.symmetry["kind"] for h in houses}
+    assert "none" in kinds and len(kinds) >= 2
+    assert any(len(p) > 4 for h in houses for p in h.floorplan.rooms)  # L-shaped rooms
+    assert any(lab == "corridor" for h in houses for lab in h.floorplan.room_labels)
+
+
+def test_rooms_are_connected_through_doors(houses):
+    """Every room reaches every other through door gaps in the rasterised map."""
+    for h in houses[:5]:
+        fp = h.floorplan
+        free = (F.render_gray(fp) == 255).astype(np.uint8)
+        n, lab = cv2.connectedComponents(free, connectivity=4)
+        inside = set()
+        for p in fp.rooms:
+            rr, cc = np.nonzero(F.polygon_mask([p], fp.resolution, fp.height_px, fp.width_px) & (free > 0))
+            inside.add(int(lab[rr[len(rr) // 2], cc[len(cc) // 2]]))
+        assert len(inside) == 1 and 0 not in inside
+
+
+def test_furniture_inside_rooms_and_off_the_map(houses):
+    for h in houses[:5]:
+        fp = h.floorplan
+        gray = F.render_gray(fp)
+        for box in h.furniture:
+            assert any(np.all(H.point_in_polygon(box, p)) for p in fp.rooms)
+            # Not on the floorplan: the map is white under the box (away from the walls).
+            inner = F.polygon_mask([box], fp.resolution, fp.height_px, fp.width_px)
+            inner = cv2.erode(inner.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+            assert inner.any() and np.all(gray[inner] == 255)
+
+
+def test_generation_is_deterministic():
+    a = H.generate_house(np.random.default_rng(5)).to_dict()
+    b = H.generate_house(np.random.default_rng(5)).to_dict()
+    assert json.dumps(a) == json.dumps(b)
+
+
+def test_house_dict_round_trip(houses):
+    h = houses[0]
+    back = H.House.from_dict(json.loads(json.dumps(h.to_dict())))
+    np.testing.assert_allclose(back.furniture, h.furniture, atol=1e-5)
+    np.testing.assert_array_equal(F.render_gray(back.floorplan), F.render_gray(h.floorplan))
+
+
+def test_rect_union_outline():
+    el = H.rect_union_outline(np.array([[0, 0, 4, 2], [0, 2, 2, 5]], float))
+    assert len(el) == 6 and abs(F.polygon_area(el)) == pytest.approx(14.0)
+    assert H.rect_union_outline(np.array([[0, 0, 1, 1], [2, 0, 3, 1]], float)) is None  # two pieces
+    inset = H.inset_rectilinear(el, 0.1)  # [0.1, 3.9] x [0.1, 1.9] + [0.1, 1.9] x [1.9, 4.9]
+    assert abs(F.polygon_area(inset)) == pytest.approx(3.8 * 1.8 + 1.8 * 3.0)
+    assert np.all(H.point_in_polygon(np.array([[1.0, 1.0], [1.0, 4.0], [3.5, 1.0]]), inset))
+    assert not np.any(H.point_in_polygon(np.array([[3.0, 3.0], [0.05, 1.0]]), inset))
+
+
+# --------------------------------------------------------------------------- symmetric houses
+
+
+@pytest.mark.parametrize("kind, share", [("rot180", 0.9), ("mirror", 0.9), ("repeat", 0.25)])
+def test_symmetric_houses_give_distant_pose_pairs_with_matching_views(kind, share):
+    """Twin poses metres apart see near-identical depth40 (>= 80% of the columns within 5 cm)
+    and near-identical photos. Repeated blocks differ at the seam door and the end walls, so
+    only views facing neither match there."""
+    cfg = dataclasses.replace(H.PRESETS["small"], symmetric_share=1.0, symmetry_kinds=(kind,))
+    house = H.generate_house(np.random.default_rng(21), cfg)
+    assert house.symmetry["kind"] == kind
+    geo = R.SceneGeometry(house)
+    poses = sample_poses(geo, 24, np.random.default_rng(0))
+    twins = house.symmetric_pose(poses)
+    far = np.hypot(*(twins[:, :2] - poses[:, :2]).T) * house.floorplan.resolution > 2.0  # metres apart
+    assert far.sum() >= 12
+    poses, twins = poses[far], twins[far]
+    match = []
+    for p, q in zip(poses, twins):
+        d_p, d_q = geo.columns(p)[0], geo.columns(q)[0]
+        if kind == "mirror":
+            d_q = d_q[::-1]  # the mirror image sees the columns in reverse order
+        match.append(np.mean(np.abs(d_p - d_q) < 0.05) >= 0.8)
+    assert np.mean(match) >= share
+    # The photos match too, far better than a random other view does.
+    i = int(np.argmax(match))
+    j = (i + 1) % len(poses)
+    cam, cond = R.Camera(48, 80), R.ViewConditions()
+    a = R.render_view(geo, poses[i], cam, cond).rgb.astype(float)
+    b = R.render_view(geo, twins[i], cam, cond).rgb.astype(float)
+    if kind == "mirror":
+        b = b[:, ::-1]
+    other = R.render_view(geo, poses[j], cam, cond).rgb.astype(float)
+    assert np.abs(a - b).mean() < 0.35 * np.abs(a - other).mean()
+
+
+def test_symmetric_pose_is_an_involution(houses):
+    for kind in ("rot180", "mirror", "repeat"):
+        cfg = dataclasses.replace(H.PRESETS["small"], symmetric_share=1.0, symmetry_kinds=(kind,))
+        house = H.generate_house(np.random.default_rng(3), cfg)
+        p = sample_poses(house, 5, np.random.default_rng(1))
+        back = house.symmetric_pose(house.symmetric_pose(p))
+        np.testing.assert_allclose(back[:, :2], p[:, :2], atol=1e-9)
+        np.testing.assert_allclose(np.cos(back[:, 2] - p[:, 2]), 1.0, atol=1e-9)
+        assert np.all(F.free_mask(house.floorplan)[house.symmetric_pose(p)[:, 1].astype(int),
+                                                   house.symmetric_pose(p)[:, 0].astype(int)])
+    with pytest.raises(ValueError):
+        next(h for h in houses if h.symmetry["kind"] == "none").symmetric_pose(p)
+
+
+# --------------------------------------------------------------------------- renderer
+
+
+def two_room_plan():
+    t = 0.1
+    r1 = np.array([[0.51, 0.51], [4.51, 0.51], [4.51, 3.51], [0.51, 3.51]])
+    r2 = np.array([[4.61, 0.51], [7.51, 0.51], [7.51, 3.51], [4.61, 3.51]])
+    walls = [[r[i], r[(i + 1) % 4]] for r in (r1, r2) for i in range(4)]
+    return F.Floorplan.fit(walls, [r1, r2], wall_thickness=t, doors=[[[4.56, 1.51], [4.56, 2.41]]],
+                           windows=[[[1.01, 0.46], [2.01, 0.46]]]).with_door_gaps()
+
+
+def test_render_user_floorplan_and_column_handedness():
+    """Column 0 looks along theta + fov/2: a door to the camera's right shows in the right half
+    of the photo and of depth40/labels40."""
+    fp = two_room_plan()
+    pose = np.array([2.0, 2.6, 0.0]) / np.array([0.02, 0.02, 1.0])  # facing +x; door at smaller y
+    house = H.house_from_floorplan(fp, seed=1)
+    view = R.render_view(house, pose, R.Camera(120, 200), R.ViewConditions())
+    assert view.rgb.shape == (120, 200, 3) and view.rgb.dtype == np.uint8
+    door_cols = np.nonzero(view.labels40 == F.LABEL_DOOR)[0]
+    assert door_cols.size >= 3 and door_cols.min() >= 20  # right half
+    angles = rays.column_angles()
+    assert np.all(angles[door_cols] < 0)
+    # The doorway (frame colour, or the far room's deeper wall) sits in the right half: the
+    # image column of largest depth matches the deepest depth40 column.
+    deep = np.argmax(view.depth40)
+    assert deep >= 20 and view.depth40[deep] > 4.0
+    frame = np.all(np.abs(view.rgb.astype(int) - house.appearance.frame * 255 * 0.95) < 12, axis=-1)
+    frame_cols = np.nonzero(frame.any(0))[0]
+    assert frame_cols.size and frame_cols.mean() > 100
+    # Geometry agrees with F3Loc's rays on the rasterised map.
+    d_map = rays.depth_columns(F.render_gray(fp), pose[None], fp.resolution)[0]
+    assert np.median(np.abs(d_map - view.depth40)) < 0.015
+
+
+def test_render_is_not_blank_and_deterministic(dataset):
+    a = R.render_view(two_room_plan(), np.array([100.0, 100.0, 0.3]), TINY, R.ViewConditions(noise_sigma=3, noise_seed=7))
+    b = R.render_view(two_room_plan(), np.array([100.0, 100.0, 0.3]), TINY, R.ViewConditions(noise_sigma=3, noise_seed=7))
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    assert a.rgb.std() > 8 and len(np.unique(a.rgb.reshape(-1, 3) // 32, axis=0)) >= 4
+
+
+def test_gravity_alignment_levels_a_tilted_photo():
+    """F3Loc's gravity_align (K R_gc K^-1 warp) of a rolled/pitched render gives the level render."""
+    fp = two_room_plan()
+    cam = R.Camera(180, 320)
+    pose = np.array([1.5 / 0.02, 2.0 / 0.02, 0.4])
+    roll, pitch = math.radians(2.5), math.radians(-4.0)
+    level = R.render_view(fp, pose, cam, R.ViewConditions()).rgb
+    tilted = R.render_view(fp, pose, cam, R.ViewConditions(roll=roll, pitch=pitch)).rgb
+    f = cam.focal_px
+    k = np.array([[f, 0, cam.width_px / 2], [0, f, cam.height_px / 2], [0, 0, 1]])
+    aligned = cv2.warpPerspective(tilted, k @ R.gravity_rotation(roll, pitch) @ np.linalg.inv(k),
+                                  (cam.width_px, cam.height_px), flags=cv2.INTER_LINEAR)
+    c = (slice(30, 150), slice(40, 280))
+    err = np.abs(aligned[c].astype(int) - level[c].astype(int)).mean()
+    assert err < 4.0
+    assert np.abs(tilted[c].astype(int) - level[c].astype(int)).mean() > 2 * err
+
+
+def test_renderer_depth_matches_the_map(houses):
+    """The geometry the photos are rendered from agrees with F3Loc rays on map.png."""
+    errs = []
+    for h in houses[:4]:
+        geo = R.SceneGeometry(h)
+        poses = sample_poses(geo, 6, np.random.default_rng(1))
+        d_map = rays.depth_columns(F.render_gray(h.floorplan), poses, h.floorplan.resolution)
+        errs.append(np.abs(np.stack([geo.columns(p)[0] for p in poses]) - d_map).ravel())
+    e = np.concatenate(errs)
+    assert np.mean(e <= 0.02) >= 0.88 and np.median(e) <= 0.015 and np.mean(e <= 0.1) >= 0.97
+
+
+# --------------------------------------------------------------------------- dataset layout
+
+
+def test_layout_and_counts(dataset):
+    scenes = _scenes(dataset)
+    assert scenes == [f"scene_{i:05d}" for i in range(3)]
+    split = yaml.safe_load((dataset / "split.yaml").read_text())
+    assert set(split) == {"train", "val", "test"}
+    assert sorted(sum(split.values(), [])) == scenes and all(split[k] for k in split)
+    for s in scenes:
+        d = dataset / s
+        imgs = sorted(os.listdir(d / "imgs"))
+        assert imgs == [f"{i:03d}.png" for i in range(4)]
+        poses = np.loadtxt(d / "poses_map.txt")
+        depth = np.loadtxt(d / "depth40.txt")
+        sem = np.loadtxt(d / "semantic40.txt")
+        assert poses.shape == (4, 5) and depth.shape == (4, 40) and sem.shape == (4, 40)
+        assert np.all((poses[:, 2] >= 0) & (poses[:, 2] < 2 * np.pi)) and np.all(np.abs(poses[:, 3:]) < 0.2)
+        img = cv2.imread(str(d / "imgs" / "000.png"))
+        assert img.shape == (48, 80, 3)
+        # F3Loc reads whitespace-split floats with single spaces.
+        assert all(len(line.split(" ")) == 40 for line in (d / "depth40.txt").read_text().splitlines())
+
+
+def test_depth40_is_f3loc_rays_on_the_written_map(dataset):
+    for s in _scenes(dataset):
+        d = dataset / s
+        m = cv2.imread(str(d / "map.png"), cv2.IMREAD_UNCHANGED)
+        assert m.ndim == 2 and set(np.unique(m)) == {0, 255}
+        poses = np.loadtxt(d / "poses_map.txt")
+        np.testing.assert_allclose(np.loadtxt(d / "depth40.txt"), rays.depth_columns(m, poses[:, :3], 0.02), atol=2e-6)
+
+
+def test_scene_json_reproduces_the_rasters(dataset):
+    for s in _scenes(dataset):
+        d = dataset / s
+        fp = F.Floorplan.from_json(d / "scene.json")
+        np.testing.assert_array_equal(F.render_gray(fp), cv2.imread(str(d / "map.png"), 0))
+        sem = F.read_floorplan_png(d / "floorplan_semantic.png", "rgb")
+        np.testing.assert_array_equal(sem, F.render_semantic(fp))
+        labels = F.semantic_labels(sem)
+        assert {F.LABEL_FREE, F.LABEL_WALL, F.LABEL_DOOR} <= set(np.unique(labels))
+        scene = json.loads((d / "scene.json").read_text())
+        assert scene["format"] == W.SCENE_FORMAT and len(scene["views"]) == 4
+
+
+def test_poses_lie_in_free_space_clear_of_walls_and_furniture(dataset):
+    for s in _scenes(dataset):
+        d = dataset / s
+        house = H.House.from_dict(json.loads((d / "scene.json").read_text()))
+        ok = valid_positions(house, PoseConfig())
+        free = F.free_mask(house.floorplan)
+        for x, y, *_ in np.loadtxt(d / "poses_map.txt"):
+            assert free[int(y), int(x)] and ok[int(y), int(x)]
+            p = np.array([[x, y]]) * 0.02
+            for box in house.furniture:
+                assert not H.point_in_polygon(p, box)[0]
+
+
+def test_images_are_not_blank(dataset):
+    for s in _scenes(dataset):
+        for name in sorted(os.listdir(dataset / s / "imgs")):
+            img = cv2.imread(str(dataset / s / "imgs" / name))
+            assert img.std() > 8
+            assert img[:, :40].mean() != img[:, 40:].mean()
+
+
+def test_same_seed_same_bytes_for_any_worker_count(tmp_path):
+    spec = _spec(scenes=2, views_per_scene=2, seed=9)
+    a, b = tmp_path / "a", tmp_path / "b"
+    W.write_dataset(a, spec, workers=1, progress=False)
+    W.write_dataset(b, spec, workers=2, progress=False)
+    files = sorted(os.path.relpath(os.path.join(r, f), a) for r, _, fs in os.walk(a) for f in fs)
+    assert files == sorted(os.path.relpath(os.path.join(r, f), b) for r, _, fs in os.walk(b) for f in fs)
+    for f in files:
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+    c = tmp_path / "c"
+    W.write_dataset(c, dataclasses.replace(spec, seed=10), workers=1, progress=False)
+    assert (c / "scene_00000" / "poses_map.txt").read_bytes() != (a / "scene_00000" / "poses_map.txt").read_bytes()
+
+
+def test_split_fractions():
+    s = W.split_scenes(3500, W.S3D_VAL_FRACTION, W.S3D_TEST_FRACTION)
+    assert (len(s["train"]), len(s["val"]), len(s["test"])) == (3000, 250, 250)
+    assert s["val"][0] == "scene_03000" and s["test"][0] == "scene_03250"
+    assert [len(W.split_scenes(n, 0.07, 0.07)[k]) for n in (1, 2) for k in ("train", "val", "test")] == [1, 0, 0, 1, 0, 1]
+
+
+# --------------------------------------------------------------------------- CLI and bad input
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "cf2loc_jax.synthetic", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_cli_writes_a_dataset_and_refuses_to_clobber(tmp_path):
+    out = tmp_path / "cli"
+    args = ["--out", str(out), "--scenes", "1", "--views-per-scene", "2", "--image-size", "32", "48",
+            "--preset", "small", "--no-progress"]
+    r = _cli(*args)
+    assert r.returncode == 0, r.stderr
+    assert "wrote 2 images" in r.stdout
+    before = (out / "scene_00000" / "poses_map.txt").read_bytes()
+    r = _cli(*args)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--overwrite" in r.stderr and str(out) in r.stderr
+    r = _cli(*args, "--overwrite", "--seed", "4")
+    assert r.returncode == 0, r.stderr
+    assert (out / "scene_00000" / "poses_map.txt").read_bytes() != before
+    assert [p for p in os.listdir(tmp_path) if ".tmp-" in p] == []
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--scenes", "0"], "--scenes"),
+    (["--scenes", "1", "--image-size", "360"], "image-size"),
+    (["--scenes", "1", "--preset", "huge"], "invalid choice"),
+    (["--scenes", "1", "--min-rooms", "5", "--max-rooms", "3"], "min_rooms"),
+    (["--scenes", "1", "--workers", "0"], "--workers"),
+    (["--scenes", "1", "--symmetric-share", "1.5"], "symmetric_share"),
+])
+def test_cli_bad_values_exit_2_with_one_line(tmp_path, args, message):
+    out = tmp_path / "bad"
+    r = _cli("--out", str(out), "--views-per-scene", "1", *args)
+    assert r.returncode == 2
+    assert message in r.stderr and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
+    assert not out.exists() and os.listdir(tmp_path) == []
+
+
+def test_failed_run_leaves_nothing_behind(tmp_path, monkeypatch):
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(W, "write_scene", boom)
+    with pytest.raises(RuntimeError):
+        W.write_dataset(tmp_path / "x", _spec(scenes=1, views_per_scene=1), progress=False)
+    assert os.listdir(tmp_path) == []
