@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import cv2
 import numpy as np
 
 from cf2loc_jax import rays
@@ -245,8 +246,6 @@ def _pad_rows(m: np.ndarray, n: int) -> np.ndarray:
 
 def _fill_nearest(ids: np.ndarray) -> np.ndarray:
     """Give cells labelled 0 the label of a nearby labelled cell (repeated max-dilation)."""
-    import cv2
-
     out = ids.astype(np.uint8) if ids.max() < 255 else ids.astype(np.uint16)
     for _ in range(64):
         hole = out == 0
@@ -401,16 +400,16 @@ def _render_rgb(geo: SceneGeometry, pose: np.ndarray, camera: Camera, cond: View
         _paint_furniture(geo, img, zbuf, r, cosa, dirs, origin, yv, h_cam)
 
     # Exposure and white balance, the camera's tilt, sensor noise.
-    img *= (cond.exposure * 255.0 * np.asarray(cond.white_balance)).astype(F32)
-    out = np.clip(img, 0, 255).astype(np.uint8)
+    gain = cond.exposure * 255.0 * np.asarray(cond.white_balance)
+    out = cv2.convertScaleAbs(cv2.multiply(img, (float(gain[0]), float(gain[1]), float(gain[2]), 0.0)))
     if warp is not None:
-        import cv2
-
         out = cv2.warpPerspective(out, warp, (camera.width_px, camera.height_px),
                                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
-    if cond.noise_sigma > 0:
-        noise = np.random.default_rng(cond.noise_seed).standard_normal(out.shape, dtype=F32)
-        out = np.clip(out + noise * F32(cond.noise_sigma), 0, 255).astype(np.uint8)
+    if cond.noise_sigma > 0:  # integer Gaussian noise from OpenCV's seeded generator (fast)
+        noise = np.empty(out.shape, np.int16)
+        cv2.setRNGSeed(cond.noise_seed)
+        cv2.randn(noise, 0.0, float(cond.noise_sigma))
+        out = cv2.add(out, noise, dtype=cv2.CV_8U)
     return out
 
 
@@ -449,6 +448,12 @@ def _column_slice(ok: np.ndarray) -> slice:
     return slice(int(cols[0]), int(cols[-1]) + 1)
 
 
+def _row_slice(yv: np.ndarray, lo: float, hi: float) -> slice:
+    """Canvas rows whose ``y`` (ascending down the image) lies in ``[lo, hi]``."""
+    y = yv[:, 0]
+    return slice(int(np.searchsorted(y, lo, "left")), int(np.searchsorted(y, hi, "right")))
+
+
 def _paint_lintels(geo, img, zbuf, r, cosa, dirs, origin, yv, h_cam, h_ceil):
     """The wall above each door (at its near face) and the soffit inside the opening."""
     hs, app = geo.house, geo.house.appearance
@@ -474,8 +479,13 @@ def _paint_lintels(geo, img, zbuf, r, cosa, dirs, origin, yv, h_cam, h_ceil):
         r2 = np.where(np.isfinite(r2), r2, r1 + geo.fp.wall_thickness)
         z1 = (r1 * cosa[sl]).astype(F32)[None]
         z2 = (r2 * cosa[sl]).astype(F32)[None]
-        y1, y2 = h_cam - yv * z1, h_cam - yv * z2
-        zb = zbuf[:, sl]
+        rs = _row_slice(yv, float(np.min((h_cam - h_ceil) / z1)),
+                        float(max(np.max((h_cam - hd) / z1), np.max((h_cam - hd) / z2))))
+        if rs.stop <= rs.start:
+            continue
+        yr = yv[rs]
+        y1, y2 = h_cam - yr * z1, h_cam - yr * z2
+        zb = zbuf[rs, sl]
         lintel = okc[None] & (y1 >= hd) & (y1 <= h_ceil) & (z1 < zb)
         soffit = okc[None] & (y1 < hd) & (y2 >= hd) & (z1 < zb)
         if not (lintel.any() or soffit.any()):
@@ -488,7 +498,7 @@ def _paint_lintels(geo, img, zbuf, r, cosa, dirs, origin, yv, h_cam, h_ceil):
         lrgb = mat[None, :, :3] * (tex * light.astype(F32)[None])[..., None]
         ends = ((along < FRAME_M) | (along > door_len[k] - FRAME_M))[None]
         frame = (lintel & ((y1 < hd + FRAME_M) | ends)) | soffit
-        patch = img[:, sl]
+        patch = img[rs, sl]
         patch[:] = np.where(lintel[..., None], lrgb, patch)
         patch[frame] = (app.frame * 0.9).astype(F32)
         zb[:] = np.where(lintel | soffit, z1, zb)
@@ -518,14 +528,19 @@ def _paint_furniture(geo, img, zbuf, r, cosa, dirs, origin, yv, h_cam):
         z_in = (r_in * cosa[sl]).astype(F32)[None]
         z_out = (r_out * cosa[sl]).astype(F32)[None]
         hb = F32(geo.furn_h[k])
-        y_in, y_out = h_cam - yv * z_in, h_cam - yv * z_out
+        rs = _row_slice(yv, float(min(np.min((h_cam - hb) / z_in), np.min((h_cam - hb) / z_out))),
+                        float(np.max(h_cam / z_in)))
+        if rs.stop <= rs.start:
+            continue
+        yr = yv[rs]
+        y_in, y_out = h_cam - yr * z_in, h_cam - yr * z_out
         okc = ok[sl][None]
         front = okc & (y_in >= 0) & (y_in <= hb)
-        top = okc & (y_in > hb) & (y_out <= hb) & (yv > 0)
+        top = okc & (y_in > hb) & (y_out <= hb) & (yr > 0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            z_top = np.where(top, (h_cam - hb) / yv, np.inf)
+            z_top = np.where(top, (h_cam - hb) / yr, np.inf)
         z_hit = np.where(front, z_in, z_top)
-        zb = zbuf[:, sl]
+        zb = zbuf[rs, sl]
         vis = (front | top) & (z_hit < zb)
         if not vis.any():
             continue
@@ -533,6 +548,6 @@ def _paint_furniture(geo, img, zbuf, r, cosa, dirs, origin, yv, h_cam):
         shade = (0.7 + 0.3 * np.abs(en[k][e_in] @ geo.key)) * here / np.sqrt(1 + (r_in / 9.0) ** 2)
         rgb = app.furniture[k].astype(F32)
         col = np.where(top[..., None], rgb * F32(1.08 * here), rgb * shade.astype(F32)[None, :, None])
-        patch = img[:, sl]
+        patch = img[rs, sl]
         patch[:] = np.where(vis[..., None], col, patch)
         zb[:] = np.where(vis, z_hit, zb)

@@ -43,7 +43,9 @@ SCENE_FORMAT = "cf2loc-synthetic-scene"
 # Structured3D's split: scenes 0-2999 train, 3000-3249 val, 3250-3499 test.
 S3D_VAL_FRACTION = 250 / 3500
 S3D_TEST_FRACTION = 250 / 3500
-PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+# Fastest lossless setting measured on noisy renders (about 10 ms for 640x360, ~300 KB).
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+              cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
 
 
 @dataclasses.dataclass(frozen=True)
