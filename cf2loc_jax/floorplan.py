@@ -502,21 +502,28 @@ def render_gray(fp: Floorplan) -> np.ndarray:
 def polygon_mask(polys: Sequence[np.ndarray], resolution: float, height_px: int, width_px: int) -> np.ndarray:
     """bool ``[H, W]``: pixels whose centre lies inside any polygon (even-odd rule per polygon)."""
     mask = np.zeros((height_px, width_px), dtype=bool)
-    yc = (np.arange(height_px) + 0.5) * resolution
     for poly in polys:
-        a = np.asarray(poly, dtype=np.float64)
+        a = np.asarray(poly, dtype=np.float64) / resolution  # pixel units
+        # Only the polygon's bounding box of pixel centres can be inside.
+        r0 = max(0, int(np.ceil(a[:, 1].min() - 0.5)))
+        r1 = min(height_px, int(np.floor(a[:, 1].max() - 0.5)) + 1)
+        c0 = max(0, int(np.ceil(a[:, 0].min() - 0.5)))
+        c1 = min(width_px, int(np.floor(a[:, 0].max() - 0.5)) + 1)
+        if r1 <= r0 or c1 <= c0:
+            continue
         b = np.roll(a, -1, axis=0)
-        crosses = (a[None, :, 1] <= yc[:, None]) != (b[None, :, 1] <= yc[:, None])  # [H, E]
+        yc = np.arange(r0, r1) + 0.5
+        crosses = (a[None, :, 1] <= yc[:, None]) != (b[None, :, 1] <= yc[:, None])  # [rows, E]
         rows, edges = np.nonzero(crosses)
         if rows.size == 0:
             continue
         ea, eb = a[edges], b[edges]
         x = ea[:, 0] + (yc[rows] - ea[:, 1]) * (eb[:, 0] - ea[:, 0]) / (eb[:, 1] - ea[:, 1])
         # Each crossing toggles the parity of every pixel centre to its right.
-        start = np.clip(np.ceil(x / resolution - 0.5), 0, width_px).astype(np.int64)
-        toggles = np.zeros((height_px, width_px + 1), dtype=np.int64)
+        start = np.clip(np.ceil(x - 0.5), c0, c1).astype(np.int64) - c0
+        toggles = np.zeros((r1 - r0, c1 - c0 + 1), dtype=np.int32)
         np.add.at(toggles, (rows, start), 1)
-        mask |= (np.cumsum(toggles, axis=1)[:, :width_px] & 1).astype(bool)
+        mask[r0:r1, c0:c1] |= (np.cumsum(toggles, axis=1)[:, : c1 - c0] & 1).astype(bool)
     return mask
 
 

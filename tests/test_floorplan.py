@@ -332,3 +332,11 @@ def test_polygon_mask_matches_point_in_polygon():
                     for r, c in zip(rr.ravel(), cc.ravel())]).reshape(h, w)
     np.testing.assert_array_equal(mask, ref)
     assert mask.sum() * res**2 == pytest.approx(abs(F.polygon_area(el)), rel=0.05)
+
+
+def test_schema_doc_example_is_valid():
+    import os
+    doc = os.path.join(os.path.dirname(__file__), "..", "docs", "floorplan_schema.md")
+    example = open(doc).read().split("```json")[1].split("```")[0]
+    fp = F.Floorplan.from_dict(json.loads(example))
+    assert len(fp.rooms) == 2 and len(fp.doors) == 1 and fp.width_px == 401

@@ -369,6 +369,31 @@ def test_cli_bad_values_exit_2_with_one_line(tmp_path, args, message):
     assert not out.exists() and os.listdir(tmp_path) == []
 
 
+def test_cli_user_floorplan(tmp_path):
+    plan = tmp_path / "plan.json"
+    two_room_plan().with_resolution(0.01).to_json(plan)
+    out = tmp_path / "mine"
+    r = _cli("--out", str(out), "--scenes", "2", "--views-per-scene", "2", "--image-size", "32", "48",
+             "--floorplan", str(plan), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    fp = F.Floorplan.from_json(out / "scene_00001" / "scene.json")
+    assert fp.resolution == 0.02 and len(fp.rooms) == 2
+    a, b = (json.loads((out / s / "scene.json").read_text())["appearance"]["wall"] for s in _scenes(out))
+    assert a != b  # each scene its own materials
+    d = json.loads(plan.read_text())
+    d["rooms"][0]["polygon"] = [[1, 1], [3, 3], [3, 1], [1, 3]]
+    plan.write_text(json.dumps(d))
+    r = _cli("--out", str(tmp_path / "bad"), "--scenes", "1", "--views-per-scene", "1", "--floorplan", str(plan))
+    assert r.returncode == 2 and "self-intersecting" in r.stderr and str(plan) in r.stderr
+    assert r.stderr.count("\n") == 1 and not (tmp_path / "bad").exists()
+
+
+def test_out_path_that_is_a_file(tmp_path):
+    (tmp_path / "f").write_text("x")
+    r = _cli("--out", str(tmp_path / "f"), "--scenes", "1", "--views-per-scene", "1")
+    assert r.returncode == 2 and "not a folder" in r.stderr
+
+
 def test_failed_run_leaves_nothing_behind(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("disk full")

@@ -27,6 +27,8 @@ def build_parser() -> errors.ArgumentParser:
     p.add_argument("--max-rooms", type=int, help="override the preset's maximum number of rooms")
     p.add_argument("--symmetric-share", type=float, help="share of houses made of two symmetric copies")
     p.add_argument("--max-furniture", type=int, help="at most this many furniture boxes per room (0 = none)")
+    p.add_argument("--floorplan", metavar="JSON",
+                   help="render every scene in this floorplan (docs/floorplan_schema.md) instead of random houses")
     p.add_argument("--fov", type=float, default=80.0, help="horizontal field of view in degrees")
     p.add_argument("--val-fraction", type=float, default=S3D_VAL_FRACTION)
     p.add_argument("--test-fraction", type=float, default=S3D_TEST_FRACTION)
@@ -51,7 +53,8 @@ def spec_from_args(a) -> DatasetSpec:
     house = dataclasses.replace(house, **over)
     camera = Camera(height_px=a.image_size[0], width_px=a.image_size[1], fov_deg=a.fov)
     return DatasetSpec(scenes=a.scenes, views_per_scene=a.views_per_scene, seed=a.seed, camera=camera,
-                       house=house, val_fraction=a.val_fraction, test_fraction=a.test_fraction).check()
+                       house=house, val_fraction=a.val_fraction, test_fraction=a.test_fraction,
+                       floorplan_json=a.floorplan).check()
 
 
 @errors.cli

@@ -611,12 +611,23 @@ def make_appearance(rng, n_rooms: int, n_furniture: int) -> Appearance:
     )
 
 
-def house_from_floorplan(fp: Floorplan, seed: int = 0, ceiling_height: float = 2.7) -> House:
-    """A renderable house for a user's floorplan: random materials (by ``seed``), no furniture."""
+def house_from_floorplan(fp: Floorplan, seed: int = 0, cfg: HouseConfig | None = None) -> House:
+    """A renderable house for a user's floorplan: materials, heights and (when ``cfg`` is given)
+    furniture drawn from ``seed``; without ``cfg`` no furniture and a 2.7 m ceiling."""
     rng = np.random.default_rng(seed)
-    return House(floorplan=fp, furniture=np.zeros((0, 4, 2)), furniture_height=np.zeros(0),
-                 appearance=make_appearance(rng, len(fp.rooms), 0), ceiling_height=ceiling_height,
-                 door_height=min(2.1, ceiling_height - 0.2), window_sill=0.9, window_top=min(2.1, ceiling_height - 0.3))
+    furniture, heights = [], []
+    if cfg is not None:
+        placed: list = []
+        for poly in fp.rooms:
+            for box, hgt in _place_furniture(rng, poly, fp.doors, placed, cfg,
+                                             int(rng.integers(cfg.furniture_per_room[0], cfg.furniture_per_room[1] + 1))):
+                furniture.append(box)
+                heights.append(hgt)
+    ceiling = float(rng.uniform(*cfg.ceiling_m)) if cfg is not None else 2.7
+    return House(floorplan=fp, furniture=np.asarray(furniture, dtype=np.float64).reshape(-1, 4, 2),
+                 furniture_height=np.asarray(heights, dtype=np.float64),
+                 appearance=make_appearance(rng, len(fp.rooms), len(furniture)), ceiling_height=ceiling,
+                 door_height=min(2.1, ceiling - 0.2), window_sill=0.9, window_top=min(2.1, ceiling - 0.3))
 
 
 # --------------------------------------------------------------------------- the house

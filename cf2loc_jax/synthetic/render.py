@@ -16,9 +16,12 @@ reads the ray table of its azimuth. Per view:
    z-buffer; then light (a key direction per house, per-room level, distance fall-off),
    exposure, white balance and sensor noise.
 
-``depth40`` is the floorplan depth of F3Loc (walls only, z-depth, columns uniform in pixel
-space, column 0 along ``theta + fov/2``): :func:`cf2loc_jax.rays.depth_columns` on the
-rasterised ``map.png`` gives the same numbers up to rasterisation.
+``View.depth40`` is the floorplan depth of F3Loc (walls only, z-depth, columns uniform in pixel
+space, column 0 along ``theta + fov/2``) from the vector geometry the photo is rendered from;
+:func:`cf2loc_jax.rays.depth_columns` on the rasterised ``map.png`` (what the writer stores, as
+F3Loc does) agrees with it to about half a pixel. The camera's handedness follows F3Loc/S3D: the
+map frame is read as a right-handed world (x east, y north), so the image's left edge looks
+along ``theta + fov/2``.
 """
 
 from __future__ import annotations
@@ -496,8 +499,7 @@ def _paint_lintels(geo, img, zbuf, r, cosa, dirs, origin, yv, h_cam, h_ceil):
         mat = geo.wall_mat[lroom].astype(F32)
         tex = _texture(mat[None], along.astype(F32)[None], y1)
         lrgb = mat[None, :, :3] * (tex * light.astype(F32)[None])[..., None]
-        ends = ((along < FRAME_M) | (along > door_len[k] - FRAME_M))[None]
-        frame = (lintel & ((y1 < hd + FRAME_M) | ends)) | soffit
+        frame = (lintel & (y1 < hd + FRAME_M)) | soffit  # the head of the door frame
         patch = img[rs, sl]
         patch[:] = np.where(lintel[..., None], lrgb, patch)
         patch[frame] = (app.frame * 0.9).astype(F32)

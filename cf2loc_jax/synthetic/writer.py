@@ -21,6 +21,7 @@ Everything is written into a temporary sibling folder that is renamed to ``OUT``
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import multiprocessing as mp
 import os
@@ -34,8 +35,8 @@ from tqdm import tqdm
 
 from cf2loc_jax import rays
 from cf2loc_jax.errors import InputError
-from cf2loc_jax.floorplan import render_gray, render_semantic
-from cf2loc_jax.synthetic.houses import House, HouseConfig, generate_house
+from cf2loc_jax.floorplan import Floorplan, render_gray, render_semantic
+from cf2loc_jax.synthetic.houses import House, HouseConfig, generate_house, house_from_floorplan
 from cf2loc_jax.synthetic.poses import PoseConfig, sample_poses
 from cf2loc_jax.synthetic.render import Camera, SceneGeometry, ViewConfig, render_view
 
@@ -61,6 +62,7 @@ class DatasetSpec:
     poses: PoseConfig = PoseConfig()
     val_fraction: float = S3D_VAL_FRACTION
     test_fraction: float = S3D_TEST_FRACTION
+    floorplan_json: str | None = None  # render every scene in this user floorplan instead
 
     def check(self) -> "DatasetSpec":
         if self.scenes < 1:
@@ -79,6 +81,8 @@ class DatasetSpec:
         if self.val_fraction + self.test_fraction >= 1.0:
             raise InputError("--val-fraction + --test-fraction must be below 1")
         self.house.check()
+        if self.floorplan_json is not None:
+            user_floorplan(self.floorplan_json)
         return self
 
     def to_dict(self) -> dict:
@@ -103,10 +107,23 @@ def scene_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,)))
 
 
+@functools.lru_cache(maxsize=4)
+def user_floorplan(path: str) -> Floorplan:
+    """A validated user floorplan (``InputError`` naming the file otherwise); cached per process."""
+    return Floorplan.from_json(path)
+
+
 def make_scene(spec: DatasetSpec, index: int):
-    """(house, poses [V, 5] (x_px, y_px, theta, roll, pitch), views, conditions) of scene ``index``."""
+    """(house, poses [V, 5] (x_px, y_px, theta, roll, pitch), views, conditions) of scene ``index``.
+
+    With ``spec.floorplan_json`` every scene is that floorplan with its own materials,
+    furniture and views."""
     rng = scene_rng(spec.seed, index)
-    house = generate_house(rng, spec.house)
+    if spec.floorplan_json is None:
+        house = generate_house(rng, spec.house)
+    else:
+        fp = user_floorplan(spec.floorplan_json).with_resolution(spec.house.resolution)  # map.png's m/px
+        house = house_from_floorplan(fp, int(rng.integers(2**31)), spec.house)
     geo = SceneGeometry(house)
     poses = sample_poses(geo, spec.views_per_scene, rng, spec.poses, spec.camera.fov_deg)
     conds = [spec.view.sample(rng) for _ in range(spec.views_per_scene)]
@@ -185,7 +202,11 @@ def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, o
             for job in jobs:
                 bar.update(_scene_job(job))
         else:
-            with mp.get_context("spawn").Pool(min(workers, spec.scenes)) as pool:
+            # forkserver: workers fork from a clean server that has imported the renderer once
+            # (fast start, and safe when the caller runs threads, e.g. JAX's).
+            ctx = mp.get_context("forkserver")
+            ctx.set_forkserver_preload(["cf2loc_jax.synthetic.writer"])
+            with ctx.Pool(min(workers, spec.scenes)) as pool:
                 for n in pool.imap_unordered(_scene_job, jobs):
                     bar.update(n)
         bar.close()
