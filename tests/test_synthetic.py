@@ -204,6 +204,21 @@ def test_render_user_floorplan_and_column_handedness():
     assert np.median(np.abs(d_map - view.depth40)) < 0.015
 
 
+def test_window_columns_show_the_outside():
+    fp = two_room_plan()
+    pose = np.array([1.51 / 0.02, 2.5 / 0.02, 1.5 * math.pi])  # facing -y, the window wall
+    view = R.render_view(fp, pose, R.Camera(120, 200), R.ViewConditions(camera_height=1.5))
+    cols = np.nonzero(view.labels40 == F.LABEL_WINDOW)[0]
+    assert 8 <= cols.size < 40
+    # At eye level those image columns show the bright sky/ground pane, the others the wall.
+    px = (cols * 5 + 2).clip(0, 199)
+    others = np.setdiff1d(np.arange(2, 200, 5), px)
+    sky = np.abs(view.rgb[55, px].astype(float) - R._GROUND * 255).sum(-1) < 60
+    sky |= np.abs(view.rgb[55, px].astype(float) - R._SKY * 255).sum(-1) < 60
+    assert sky.mean() > 0.7
+    assert np.mean(np.abs(view.rgb[55, others].astype(float) - R._GROUND * 255).sum(-1) < 60) < 0.2
+
+
 def test_render_is_not_blank_and_deterministic(dataset):
     a = R.render_view(two_room_plan(), np.array([100.0, 100.0, 0.3]), TINY, R.ViewConditions(noise_sigma=3, noise_seed=7))
     b = R.render_view(two_room_plan(), np.array([100.0, 100.0, 0.3]), TINY, R.ViewConditions(noise_sigma=3, noise_seed=7))
