@@ -749,3 +749,14 @@ def local_from_crop_pixel(
     if oriented:
         return np.stack([-dv, du], axis=-1)
     return np.stack([du, dv], axis=-1)
+
+
+def crop_grid_local_m(n: int, size_m: float = CROP_SIZE_M) -> np.ndarray:
+    """Local metres ``[n * n, 2]`` (forward, right) of the centres of an ``n x n`` grid over the
+    oriented crop, row-major: the official dense refiner's token coordinates
+    (``build_dense_coordinates`` + ``coordinates_to_local_m``). They place the pose at the grid's
+    centre; the cv2 crop puts it half a raw pixel right of and below that (0.01 m at 0.02 m/px).
+    """
+    g = (np.arange(n, dtype=np.float64) + 0.5) / n * 2.0 - 1.0
+    gy, gx = np.meshgrid(g, g, indexing="ij")
+    return np.stack([-gy.ravel(), gx.ravel()], axis=-1) * (size_m / 2.0)

@@ -340,3 +340,15 @@ def test_schema_doc_example_is_valid():
     example = open(doc).read().split("```json")[1].split("```")[0]
     fp = F.Floorplan.from_dict(json.loads(example))
     assert len(fp.rooms) == 2 and len(fp.doors) == 1 and fp.width_px == 401
+
+
+def test_crop_grid_matches_crop_pixels():
+    res, n = 0.02, 250  # one grid cell per crop pixel (no resize)
+    grid = F.crop_grid_local_m(n)
+    assert grid.shape == (n * n, 2)
+    vv, uu = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    pix = F.local_from_crop_pixel(np.stack([uu.ravel(), vv.ravel()], -1), res, out_size=n)
+    # Same cells up to the half raw pixel by which the official grid centres the pose.
+    np.testing.assert_allclose(pix - grid, np.broadcast_to([0.5 * res, -0.5 * res], grid.shape), atol=1e-9)
+    # Token 0 is the top-left: ahead of and to the left of the pose.
+    assert grid[0, 0] > 2.4 and grid[0, 1] < -2.4
