@@ -186,7 +186,11 @@ def _check_out(out: str, overwrite: bool) -> None:
 
 def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, overwrite: bool = False,
                   progress: bool = True) -> dict:
-    """Generate and write a whole dataset; returns a summary dict."""
+    """Generate and write a whole dataset; returns a summary dict.
+
+    ``workers > 1`` uses a ``forkserver`` process pool: a script calling this must guard its
+    entry point with ``if __name__ == "__main__":`` (as for any multiprocessing code).
+    """
     out = os.fspath(out)
     spec.check()
     if workers < 1:
