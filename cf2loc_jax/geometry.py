@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import jax.numpy as jnp
 import numpy as np
 
 Array = Any  # np.ndarray | jax.Array
@@ -24,9 +23,15 @@ TWO_PI = 2.0 * math.pi
 
 
 def _xp(*arrays: Array):
-    """The array namespace for ``arrays``: NumPy when all are NumPy/Python values."""
+    """The array namespace for ``arrays``: NumPy when all are NumPy/Python values.
+
+    ``jax.numpy`` is imported only when needed, so data-loader worker processes that use the
+    NumPy path never import JAX.
+    """
     if all(isinstance(a, (np.ndarray, np.generic, float, int)) for a in arrays):
         return np
+    import jax.numpy as jnp  # noqa: PLC0415 - deferred on purpose (see docstring)
+
     return jnp
 
 
