@@ -1,0 +1,564 @@
+"""Dataset layouts on disk and the lazy frame index that reads any of them.
+
+Four layouts, as the official loader's ``DisCo_model/disco_dataset.py::_scene_format`` reads
+them (checked against F3Loc, SemRayLoc and the official ``scripts/prepare_zind.py``):
+
+========== ============== ===== ====================== ====== ====== ========= ===== ============ ====
+layout     pose file      rgb   map file               m/px   unit   origin    theta depth file   rays
+========== ============== ===== ====================== ====== ====== ========= ===== ============ ====
+s3d        poses_map.txt  imgs  map.png                0.02   px     -         +1    depth40.txt  +1
+gibson     poses.txt      rgb   map.png                0.01   m      map centre +1   depth40.txt  +1
+zind       poses_map.txt  rgb   map.png                0.01   px     -         +1    depth40.txt  +1
+semrayloc  poses.txt      rgb   floorplan_semantic.png 0.01   m      top-left  -1    depth.txt    -1
+========== ============== ===== ====================== ====== ====== ========= ===== ============ ====
+
+Every layout is converted at load time into the internal convention (REFERENCE.md §1):
+``(x_px, y_px, theta)`` in the full-resolution map's pixel frame, ``theta`` in ``[0, 2*pi)``.
+Metre poses become ``x / res`` (plus ``W/2``, ``H/2`` for a centre origin, F3Loc's Gibson
+``x / 0.01 + w / 2``); ``theta`` becomes ``(sign * theta) mod 2*pi``.
+
+Further facts the table cannot hold:
+
+* Images: ``.png``/``.jpg``/``.jpeg`` files of the rgb folder sorted by integer stem, with
+  ``major-minor`` stems (ZInD ``00003-2.jpg``, F3Loc Gibson ``00003-2.png``) sorted as
+  ``(major, minor)`` -- the official ``_sort_key``. S3D names are ``0.png`` (F3Loc's
+  ``gather_data_s3d.py``) or ``000.png`` (its README); both sort the same.
+* Semantic colour maps (SemRayLoc's ``floorplan_semantic.png``: walls black, doors red, windows
+  blue, free white) come with ``semrayloc`` (it *is* the map) and, when present in the scene
+  folder, with ``zind`` (the official SemRayLoc-based prepare copies it there) and ``s3d`` (our
+  synthetic world writes it; F3Loc's real S3D has none). It must have the map's size.
+* ``semrayloc`` also carries ``semantic.txt``: one class per depth ray (SemRayLoc's
+  ``ObjectType``: 0 wall, 1 window, 2 door, 3 unknown).
+* Ray handedness (``Layout.ray_sign``): depth column ``j`` (image left to right) looks along
+  ``theta + ray_sign * rays.column_angles()[j]`` in the pixel frame. F3Loc casts S3D/Gibson
+  rays with ``(cos, sin)`` in ``(col, row)``, so column 0 is at ``theta + fov/2`` (+1); the
+  official ZInD prepare does the same (+1). SemRayLoc casts ``(cos, -sin)`` with its own
+  (un-negated) theta, which in the pixel frame puts column 0 at ``theta - fov/2`` (-1): its
+  maps have ``y`` flipped (``vy = -y / res - bbox``), F3Loc's do not. Depth values are passed
+  through unchanged.
+* ``split.yaml``: a mapping ``split -> [scene, ...]``; whitespace inside names is dropped,
+  duplicates and scenes shared by two splits are refused, and listed scenes whose folder is
+  missing are skipped with a warning (the official behaviour: the released S3D split lists
+  unavailable training scenes). SemRayLoc keeps its split outside the data folder
+  (``datasets_semrayloc/split.yaml``): pass ``split_file``.
+
+Where REFERENCE.md §2 and the sources differ: SemRayLoc's depth file is ``depth.txt`` (the
+official SemRayLoc config sets ``depth_file: depth.txt``), not ``depth40.txt``; its S3D scenes
+are named ``scene_<int>`` without zero padding; and F3Loc's own S3D loader reads ``rgb/``
+while the official code (and F3Loc's process README) use ``imgs/`` -- we follow the official.
+
+A :class:`FrameDataset` reads the text files of its scenes eagerly (as the official loader
+does) and decodes images and maps only on access, so ``len`` and random access by index are
+cheap: what grain's ``MapDataset`` needs.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import os
+import warnings
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+import yaml
+from PIL import Image
+
+from cf2loc_jax import floorplan
+from cf2loc_jax.errors import InputError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+TWO_PI = 2.0 * math.pi
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """How one dataset layout stores a scene (see the module table)."""
+
+    name: str
+    pose_file: str
+    rgb_dir: str
+    map_file: str
+    resolution: float  # m/px of the map
+    pose_in_metres: bool
+    origin: str  # "center" or "top_left"; only used for metre poses
+    theta_sign: float
+    depth_file: str
+    semantic_map_file: str | None  # read when present in the scene folder
+    semantic_ray_file: str | None
+    ray_sign: int
+
+    def poses_to_internal(self, raw: np.ndarray, wh: tuple[int, int], resolution: float) -> np.ndarray:
+        """Layout poses ``[N, >=3]`` -> internal ``(x_px, y_px, theta)`` float64 ``[N, 3]``."""
+        p = np.array(raw[:, :3], dtype=np.float64)
+        if self.pose_in_metres:
+            p[:, :2] /= resolution
+            if self.origin == "center":
+                p[:, 0] += wh[0] / 2.0
+                p[:, 1] += wh[1] / 2.0
+        p[:, 2] = np.mod(self.theta_sign * p[:, 2], TWO_PI)
+        return p
+
+    def poses_from_internal(self, poses: np.ndarray, wh: tuple[int, int], resolution: float) -> np.ndarray:
+        """Inverse of :meth:`poses_to_internal` (what a writer of this layout stores)."""
+        p = np.array(poses[:, :3], dtype=np.float64)
+        if self.pose_in_metres:
+            if self.origin == "center":
+                p[:, 0] -= wh[0] / 2.0
+                p[:, 1] -= wh[1] / 2.0
+            p[:, :2] *= resolution
+        p[:, 2] = np.mod(self.theta_sign * p[:, 2], TWO_PI)
+        return p
+
+
+LAYOUTS: dict[str, Layout] = {
+    "s3d": Layout("s3d", "poses_map.txt", "imgs", "map.png", 0.02, False, "top_left", 1.0,
+                  "depth40.txt", "floorplan_semantic.png", None, 1),
+    "gibson": Layout("gibson", "poses.txt", "rgb", "map.png", 0.01, True, "center", 1.0,
+                     "depth40.txt", None, None, 1),
+    "zind": Layout("zind", "poses_map.txt", "rgb", "map.png", 0.01, False, "top_left", 1.0,
+                   "depth40.txt", "floorplan_semantic.png", None, 1),
+    "semrayloc": Layout("semrayloc", "poses.txt", "rgb", "floorplan_semantic.png", 0.01, True,
+                        "top_left", -1.0, "depth.txt", "floorplan_semantic.png", "semantic.txt", -1),
+}
+
+
+def get_layout(name: str) -> Layout:
+    """The layout called ``name``, or an :class:`InputError` listing the known ones."""
+    try:
+        return LAYOUTS[name]
+    except KeyError:
+        raise InputError(f"unknown layout {name!r}; expected one of {', '.join(LAYOUTS)}") from None
+
+
+# --------------------------------------------------------------------------- problems
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """One integrity finding: which scene, which file (and line), what is wrong."""
+
+    scene: str
+    path: str
+    message: str
+    line: int | None = None
+
+    def to_error(self) -> InputError:
+        where = f"line {self.line}: " if self.line is not None else ""
+        return InputError(where + self.message, self.path)
+
+
+# --------------------------------------------------------------------------- splits
+
+
+def read_splits(path: str | os.PathLike) -> dict[str, list[str]]:
+    """``split.yaml`` -> ``{split: [scene, ...]}`` with the official validation."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("split file not found (each dataset root needs a split.yaml)", path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise InputError(f"not valid YAML ({type(e).__name__})", path) from None
+    if not isinstance(data, dict):
+        raise InputError("must be a mapping of split name to a list of scene names", path)
+    splits: dict[str, list[str]] = {}
+    for name, scenes in data.items():
+        if not isinstance(scenes, list):
+            raise InputError(f"split {name!r} must be a list of scene names", path)
+        names = ["".join(str(s).split()) for s in scenes]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise InputError(f"split {name!r} lists scenes twice: {', '.join(dup[:5])}", path)
+        splits[str(name)] = names
+    keys = list(splits)
+    for i, a in enumerate(keys):
+        for b in keys[i + 1:]:
+            both = sorted(set(splits[a]) & set(splits[b]))
+            if both:
+                raise InputError(f"scenes in both {a!r} and {b!r}: {', '.join(both[:5])}", path)
+    return splits
+
+
+# --------------------------------------------------------------------------- text tables
+
+
+def read_table(path: Path, scene: str, min_cols: int, what: str) -> tuple[np.ndarray, list[int], list[Problem]]:
+    """Whitespace-separated numbers per line -> ``[N, C]`` float64, their line numbers, problems.
+
+    Blank lines are skipped (as the official loader does). A line with fewer than ``min_cols``
+    numbers, or fewer than the first line, is truncated; a line that does not parse or holds
+    NaN/inf is bad. Bad lines are left out of the array.
+    """
+    problems: list[Problem] = []
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return np.zeros((0, min_cols)), [], [Problem(scene, str(path), f"{what} file missing")]
+    except (OSError, UnicodeDecodeError) as e:
+        return np.zeros((0, min_cols)), [], [Problem(scene, str(path), f"{what} file unreadable ({e})")]
+    rows: list[list[float]] = []
+    line_numbers: list[int] = []
+    width: int | None = None
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            values = [float(v) for v in line.split()]
+        except ValueError:
+            problems.append(Problem(scene, str(path), f"not a list of numbers: {line.strip()[:40]!r}", number))
+            continue
+        need = max(min_cols, width or 0)
+        if len(values) < need:
+            problems.append(Problem(scene, str(path), f"truncated {what} line ({len(values)} values, expected {need})", number))
+            continue
+        if not all(math.isfinite(v) for v in values):
+            problems.append(Problem(scene, str(path), f"NaN or infinite value in {what} line", number))
+            continue
+        width = width or len(values)
+        rows.append(values[:width])
+        line_numbers.append(number)
+    array = np.array(rows, dtype=np.float64).reshape(len(rows), width or min_cols)
+    return array, line_numbers, problems
+
+
+# --------------------------------------------------------------------------- images
+
+
+def image_sort_key(path: Path) -> tuple[int, int]:
+    """The official ``_sort_key``: integer stem, or ``(major, minor)`` for ``major-minor``."""
+    stem = path.stem
+    major, _, minor = stem.partition("-")
+    return int(major), int(minor) if minor else 0
+
+
+def list_images(rgb_dir: Path, scene: str) -> tuple[list[Path], list[Problem]]:
+    """Images of a scene in the official order, and the problems of the folder."""
+    if not rgb_dir.is_dir():
+        return [], [Problem(scene, str(rgb_dir), "image folder missing")]
+    problems: list[Problem] = []
+    keyed: dict[tuple[int, int], Path] = {}
+    for p in sorted(rgb_dir.iterdir()):
+        if not (p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES):
+            continue
+        try:
+            key = image_sort_key(p)
+        except ValueError:
+            problems.append(Problem(scene, str(p), "image name is not an integer (or major-minor) stem"))
+            continue
+        if key in keyed:
+            problems.append(Problem(scene, str(p), f"same frame number as {keyed[key].name}"))
+            continue
+        keyed[key] = p
+    if not keyed and not problems:
+        problems.append(Problem(scene, str(rgb_dir), "no images (.png/.jpg/.jpeg)"))
+    return [keyed[k] for k in sorted(keyed)], problems
+
+
+def read_rgb(path: str | os.PathLike) -> np.ndarray:
+    """Decode an image file to uint8 RGB ``[H, W, 3]`` (PIL ``convert("RGB")``, as official)."""
+    try:
+        with Image.open(path) as im:
+            im.load()
+            return np.asarray(im.convert("RGB"), dtype=np.uint8)
+    except FileNotFoundError:
+        raise InputError("file not found", path) from None
+    except (OSError, ValueError, Image.DecompressionBombError, SyntaxError) as e:
+        raise InputError(f"cannot decode image ({e})", path) from None
+
+
+def read_map_file(path: str | os.PathLike) -> np.ndarray:
+    """Decode a floorplan: uint8 ``[H, W]`` for single-channel files, ``[H, W, 3]`` RGB else."""
+    try:
+        with Image.open(path) as im:
+            im.load()
+            if im.mode in ("1", "L", "I;16", "I", "F"):
+                return np.asarray(im.convert("L"), dtype=np.uint8)
+            return np.asarray(im.convert("RGB"), dtype=np.uint8)
+    except FileNotFoundError:
+        raise InputError("floorplan not found", path) from None
+    except (OSError, ValueError, Image.DecompressionBombError, SyntaxError) as e:
+        raise InputError(f"cannot decode floorplan ({e})", path) from None
+
+
+def gray_of(map_img: np.ndarray) -> np.ndarray:
+    """uint8 ``[H, W]``: a single-channel map as is, a colour map's rounded channel mean.
+
+    The mean is what the official ``rgb`` representation feeds the gray encoder.
+    """
+    if map_img.ndim == 2:
+        return map_img
+    return np.rint(map_img.astype(np.float32).mean(axis=-1)).astype(np.uint8)
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """``(W, H)`` from the file header (no pixel decoding)."""
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except FileNotFoundError:
+        raise InputError("file not found", path) from None
+    except (OSError, ValueError, Image.DecompressionBombError, SyntaxError) as e:
+        raise InputError(f"not a readable image ({e})", path) from None
+
+
+# --------------------------------------------------------------------------- scenes
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """One scene's index: files, poses in the internal convention, ray tables; no pixels."""
+
+    name: str
+    dir: str
+    layout: Layout
+    resolution: float
+    map_path: str
+    map_wh: tuple[int, int]
+    semantic_path: str | None
+    image_paths: tuple[str, ...]
+    poses: np.ndarray  # float64 [N, 3] internal
+    depth: np.ndarray  # float32 [N, D]
+    semantic_rays: np.ndarray | None  # int32 [N, D]
+    pose_lines: tuple[int, ...]  # line number of each pose in the pose file
+
+    def __len__(self) -> int:
+        return len(self.image_paths)
+
+
+def scan_scene(root: Path, name: str, layout: Layout, resolution: float | None = None) -> tuple[Scene | None, list[Problem]]:
+    """Index one scene folder; ``None`` (with the reasons) when it cannot be used."""
+    d = root / name
+    res = float(resolution if resolution is not None else layout.resolution)
+    problems: list[Problem] = []
+    map_path = d / layout.map_file
+    wh: tuple[int, int] | None = None
+    if not map_path.is_file():
+        problems.append(Problem(name, str(map_path), "map file missing"))
+    else:
+        try:
+            wh = image_size(map_path)
+        except InputError as e:
+            problems.append(Problem(name, str(map_path), e.message))
+    semantic_path: Path | None = None
+    if layout.semantic_map_file is not None and (d / layout.semantic_map_file).is_file():
+        semantic_path = d / layout.semantic_map_file
+        if semantic_path != map_path and wh is not None:
+            try:
+                swh = image_size(semantic_path)
+                if swh != wh:
+                    problems.append(Problem(name, str(semantic_path),
+                                            f"semantic map is {swh[0]}x{swh[1]} px, {layout.map_file} is {wh[0]}x{wh[1]}"))
+            except InputError as e:
+                problems.append(Problem(name, str(semantic_path), e.message))
+    images, image_problems = list_images(d / layout.rgb_dir, name)
+    problems += image_problems
+    raw_poses, pose_lines, pose_problems = read_table(d / layout.pose_file, name, 3, "pose")
+    problems += pose_problems
+    depth, _, depth_problems = read_table(d / layout.depth_file, name, 1, "depth")
+    problems += depth_problems
+    sem_rays = None
+    counts = {"images": len(images), "poses": len(raw_poses), "depth rows": len(depth)}
+    if layout.semantic_ray_file is not None:
+        sem_rays, _, sem_problems = read_table(d / layout.semantic_ray_file, name, 1, "semantic ray")
+        problems += sem_problems
+        counts["semantic ray rows"] = len(sem_rays)
+    if not problems and len(set(counts.values())) != 1:
+        summary = ", ".join(f"{k}={v}" for k, v in counts.items())
+        problems.append(Problem(name, str(d), f"mismatched sample counts: {summary}"))
+    if problems or wh is None:
+        return None, problems
+    scene = Scene(
+        name=name,
+        dir=str(d),
+        layout=layout,
+        resolution=res,
+        map_path=str(map_path),
+        map_wh=wh,
+        semantic_path=None if semantic_path is None else str(semantic_path),
+        image_paths=tuple(str(p) for p in images),
+        poses=layout.poses_to_internal(raw_poses, wh, res),
+        depth=depth.astype(np.float32),
+        semantic_rays=None if sem_rays is None else sem_rays.astype(np.int32),
+        pose_lines=tuple(pose_lines),
+    )
+    return scene, []
+
+
+def scan_split(
+    root: str | os.PathLike,
+    layout: Layout,
+    split: str,
+    split_file: str | os.PathLike | None = None,
+    resolution: float | None = None,
+    progress: Callable[[Iterable[str]], Iterable[str]] | None = None,
+) -> tuple[list[Scene], list[str], list[Problem]]:
+    """Scan every scene of ``split``: usable scenes, listed scenes without a folder, problems."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError("dataset root is not a folder", root)
+    split_path = Path(split_file) if split_file is not None else root / "split.yaml"
+    splits = read_splits(split_path)
+    if split not in splits:
+        raise InputError(f"split {split!r} not defined (it has {', '.join(splits) or 'none'})", split_path)
+    names = splits[split]
+    scenes: list[Scene] = []
+    missing: list[str] = []
+    problems: list[Problem] = []
+    for name in progress(names) if progress else names:
+        if not (root / name).is_dir():
+            missing.append(name)
+            continue
+        scene, found = scan_scene(root, name, layout, resolution)
+        problems += found
+        if scene is not None:
+            scenes.append(scene)
+    return scenes, missing, problems
+
+
+# --------------------------------------------------------------------------- samples
+
+
+@dataclasses.dataclass(frozen=True)
+class Sample:
+    """One frame in the internal convention (REFERENCE.md §1)."""
+
+    image: np.ndarray  # uint8 [H, W, 3] RGB
+    pose: np.ndarray  # float64 [3] (x_px, y_px, theta), theta in [0, 2*pi)
+    map_gray: np.ndarray  # uint8 [Hm, Wm], walls dark on 255
+    semantic: np.ndarray | None  # uint8 [Hm, Wm, 3] RGB colour map, when the layout has one
+    labels: np.ndarray | None  # uint8 [Hm, Wm] official 5 classes of ``semantic``
+    resolution: float  # m/px of the map
+    depth: np.ndarray  # float32 [D] metres, column 0 = image left
+    ray_sign: int  # column j looks along theta + ray_sign * rays.column_angles()[j]
+    semantic_rays: np.ndarray | None  # int32 [D] SemRayLoc ray classes
+    scene: str
+    frame: int  # index in the scene's sorted image list
+    image_path: str
+
+
+class FrameDataset:
+    """All frames of one split of one dataset, indexed lazily (random access by index).
+
+    ``maps(scene_index, kind)`` decodes a scene's map once per process and keeps the last
+    ``map_cache_size`` scenes; the cache is not pickled (grain copies the dataset into its
+    worker processes).
+    """
+
+    def __init__(self, root: str | os.PathLike, layout: Layout, split: str, scenes: Sequence[Scene], map_cache_size: int = 8):
+        if not scenes:
+            raise InputError(f"split {split!r} has no usable scene", root)
+        self.root = str(root)
+        self.layout = layout
+        self.split = split
+        self.scenes = tuple(scenes)
+        sizes = np.array([len(s) for s in self.scenes], dtype=np.int64)
+        self._starts = np.concatenate([[0], np.cumsum(sizes)])
+        self.map_cache_size = int(map_cache_size)
+        self._cache: collections.OrderedDict = collections.OrderedDict()
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_cache"] = collections.OrderedDict()
+        return state
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """Global frame index -> ``(scene index, frame index in that scene)``."""
+        index = int(index)
+        if not 0 <= index < len(self):
+            raise IndexError(f"frame {index} out of range 0..{len(self) - 1}")
+        s = int(np.searchsorted(self._starts, index, side="right")) - 1
+        return s, index - int(self._starts[s])
+
+    def pose(self, index: int) -> np.ndarray:
+        s, f = self.locate(index)
+        return self.scenes[s].poses[f]
+
+    def read_image(self, index: int) -> np.ndarray:
+        s, f = self.locate(index)
+        return read_rgb(self.scenes[s].image_paths[f])
+
+    def maps(self, scene_index: int, kind: str) -> np.ndarray | None:
+        """A scene's map: ``"file"`` (the layout's map file as decoded: [H, W] or [H, W, 3]),
+        ``"gray"`` ([H, W]), ``"semantic"`` (RGB colour map or ``None``), ``"labels"``
+        (:func:`cf2loc_jax.floorplan.semantic_labels` of the colour map, or ``None``)."""
+        key = (scene_index, kind)
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        scene = self.scenes[scene_index]
+        if kind == "file":
+            value = read_map_file(scene.map_path)
+        elif kind == "gray":
+            value = gray_of(self.maps(scene_index, "file"))
+        elif kind == "semantic":
+            if scene.semantic_path is None:
+                value = None
+            else:
+                same = scene.semantic_path == scene.map_path
+                value = self.maps(scene_index, "file") if same else read_map_file(scene.semantic_path)
+                if value.ndim == 2:
+                    value = np.repeat(value[..., None], 3, axis=-1)
+        elif kind == "labels":
+            rgb = self.maps(scene_index, "semantic")
+            value = None if rgb is None else floorplan.semantic_labels(rgb)
+        else:
+            raise ValueError(f"unknown map kind {kind!r}")
+        self._cache[key] = value
+        while len(self._cache) > 4 * self.map_cache_size:
+            self._cache.popitem(last=False)
+        return value
+
+    def __getitem__(self, index: int) -> Sample:
+        s, f = self.locate(index)
+        scene = self.scenes[s]
+        return Sample(
+            image=read_rgb(scene.image_paths[f]),
+            pose=scene.poses[f].copy(),
+            map_gray=self.maps(s, "gray"),
+            semantic=self.maps(s, "semantic"),
+            labels=self.maps(s, "labels"),
+            resolution=scene.resolution,
+            depth=scene.depth[f].copy(),
+            ray_sign=scene.layout.ray_sign,
+            semantic_rays=None if scene.semantic_rays is None else scene.semantic_rays[f].copy(),
+            scene=scene.name,
+            frame=f,
+            image_path=scene.image_paths[f],
+        )
+
+
+def open_dataset(
+    root: str | os.PathLike,
+    layout: str,
+    split: str = "train",
+    split_file: str | os.PathLike | None = None,
+    resolution: float | None = None,
+    map_cache_size: int = 8,
+    progress: bool = False,
+) -> FrameDataset:
+    """Index ``split`` of the dataset at ``root`` in ``layout``; strict like the official loader.
+
+    Any problem in a listed scene (missing or unreadable file, truncated or NaN line, count
+    mismatch) raises an :class:`InputError` naming the file and line; listed scenes without a
+    folder are skipped with a ``RuntimeWarning``. ``resolution`` overrides the layout's m/px.
+    """
+    spec = get_layout(layout)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = lambda names: tqdm(names, desc=f"index {split}", unit="scene")  # noqa: E731
+    scenes, missing, problems = scan_split(root, spec, split, split_file, resolution, bar)
+    if problems:
+        raise problems[0].to_error()
+    if missing:
+        shown = ", ".join(missing[:5]) + (", ..." if len(missing) > 5 else "")
+        warnings.warn(f"split {split!r} lists {len(missing)} scene folders missing under {root}; skipped: {shown}",
+                      RuntimeWarning, stacklevel=2)
+    return FrameDataset(root, spec, split, scenes, map_cache_size)
