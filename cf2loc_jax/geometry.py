@@ -25,8 +25,8 @@ TWO_PI = 2.0 * math.pi
 def _xp(*arrays: Array):
     """The array namespace for ``arrays``: NumPy when all are NumPy/Python values.
 
-    ``jax.numpy`` is imported only when needed, so data-loader worker processes that use the
-    NumPy path never import JAX.
+    ``jax.numpy`` is imported only when needed, so NumPy-only users (the dataset readers, the
+    ``data.check`` CLI) do not pay JAX's import.
     """
     if all(isinstance(a, (np.ndarray, np.generic, float, int)) for a in arrays):
         return np
