@@ -31,9 +31,13 @@ UINT8_MAX = np.float32(255.0)
 
 
 def normalize_image(rgb: np.ndarray, mean, std) -> np.ndarray:
-    """uint8 RGB ``[H, W, 3]`` -> float32, torchvision ``ToTensor`` + ``Normalize`` order."""
-    x = rgb.astype(np.float32) / UINT8_MAX
-    return (x - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
+    """uint8 RGB ``[H, W, 3]`` -> float32 ``(x / 255 - mean) / std``: torchvision ``ToTensor`` +
+    ``Normalize``, the same float32 operations in the same order."""
+    x = rgb.astype(np.float32)
+    x /= UINT8_MAX
+    x -= np.asarray(mean, np.float32)
+    x /= np.asarray(std, np.float32)
+    return x
 
 
 def pad_to_multiple(x: np.ndarray, multiple: int) -> np.ndarray:
