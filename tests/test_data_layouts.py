@@ -45,7 +45,7 @@ def demo_scene(n: int = 6, image_hw: tuple[int, int] = (24, 40), seed: int = 0, 
     depth = rays.depth_columns(gray, poses, resolution)
     images = [rng.integers(0, 256, (*image_hw, 3), dtype=np.uint8) for _ in range(n)]
     return dict(map_gray=gray, semantic=semantic, poses=poses, depth=depth, images=images,
-                semantic_rays=rng.integers(0, 4, depth.shape))
+                semantic_rays=rng.integers(F.LABEL_WALL, F.LABEL_OTHER + 1, depth.shape))
 
 
 def write_demo_dataset(root: Path, layout: str, scenes: dict[str, dict], splits: dict[str, list[str]],
@@ -94,11 +94,11 @@ def test_one_scene_in_four_layouts_loads_to_the_same_samples(four_layouts, scene
             np.testing.assert_allclose(s.depth, scene["depth"][i], atol=1e-6)
             assert (s.scene, s.frame) == ("scene_00000", i)
             assert s.resolution == L.LAYOUTS[name].resolution
-            if name == "semrayloc":
+            if name in ("s3d", "semrayloc"):
                 np.testing.assert_array_equal(s.semantic_rays, scene["semantic_rays"][i])
-                assert s.ray_sign == -1
             else:
-                assert s.semantic_rays is None and s.ray_sign == 1
+                assert s.semantic_rays is None
+            assert s.ray_sign == (-1 if name == "semrayloc" else 1)
         s = ds[0]
         if name != "gibson":  # F3Loc's Gibson has no semantic map
             np.testing.assert_array_equal(s.semantic, scene["semantic"])
@@ -132,7 +132,11 @@ def test_files_follow_each_layouts_convention(four_layouts, scene):
     np.testing.assert_allclose(sem[:, :2] / 0.01, p[:, :2], atol=1e-9)  # metres, top-left origin
     np.testing.assert_allclose(np.mod(-sem[:, 2], 2 * math.pi), p[:, 2], atol=1e-9)  # theta sign -1
     assert (four_layouts["semrayloc"] / "scene_00000" / "depth.txt").is_file()
-    assert (four_layouts["semrayloc"] / "scene_00000" / "semantic.txt").is_file()
+    codes = first_cols(four_layouts["semrayloc"] / "scene_00000" / "semantic.txt", 40)
+    semrayloc_code = {F.LABEL_WALL: 0, F.LABEL_WINDOW: 1, F.LABEL_DOOR: 2, F.LABEL_OTHER: 3}  # ObjectType
+    np.testing.assert_array_equal(codes, np.vectorize(semrayloc_code.get)(scene["semantic_rays"]))
+    s3d_rays = first_cols(four_layouts["s3d"] / "scene_00000" / "semantic40.txt", 40)
+    np.testing.assert_array_equal(s3d_rays, scene["semantic_rays"])  # label ids as the synthetic world writes
     assert not (four_layouts["semrayloc"] / "scene_00000" / "map.png").exists()
 
 
@@ -205,6 +209,7 @@ def _edit_line(path: Path, number: int, text: str) -> None:
     (lambda d: _edit_line(d / "poses_map.txt", 4, "12.5 forty 1.0 0 0"), r"poses_map.txt: line 4: not a list of numbers"),
     (lambda d: _edit_line(d / "depth40.txt", 5, "1.0 2.0"), r"depth40.txt: line 5: truncated depth line"),
     (lambda d: (d / "imgs" / "005.png").unlink(), r"mismatched sample counts: images=5, poses=6, depth rows=6"),
+    (lambda d: _edit_line(d / "semantic40.txt", 2, " ".join(["7"] * 40)), r"semantic40.txt: line 2: semantic ray classes"),
     (lambda d: (d / "map.png").unlink(), r"map.png: map file missing"),
     (lambda d: (d / "map.png").write_bytes(b"not a png"), r"map.png: not a readable image"),
     (lambda d: (d / "floorplan_semantic.png").write_bytes(

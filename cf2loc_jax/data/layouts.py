@@ -27,8 +27,10 @@ Further facts the table cannot hold:
   blue, free white) come with ``semrayloc`` (it *is* the map) and, when present in the scene
   folder, with ``zind`` (the official SemRayLoc-based prepare copies it there) and ``s3d`` (our
   synthetic world writes it; F3Loc's real S3D has none). It must have the map's size.
-* ``semrayloc`` also carries ``semantic.txt``: one class per depth ray (SemRayLoc's
-  ``ObjectType``: 0 wall, 1 window, 2 door, 3 unknown).
+* Semantic rays: one class per depth ray, returned as :mod:`cf2loc_jax.floorplan` label ids
+  (1 wall, 2 door, 3 window, 4 other). ``semrayloc`` requires ``semantic.txt`` (SemRayLoc's
+  ``ObjectType`` codes 0 wall, 1 window, 2 door, 3 unknown, translated); ``s3d`` reads
+  ``semantic40.txt`` (label ids, written by our synthetic world) when present.
 * Ray handedness (``Layout.ray_sign``): depth column ``j`` (image left to right) looks along
   ``theta + ray_sign * rays.column_angles()[j]`` in the pixel frame. F3Loc casts S3D/Gibson
   rays with ``(cos, sin)`` in ``(col, row)``, so column 0 is at ``theta + fov/2`` (+1); the
@@ -88,6 +90,8 @@ class Layout:
     depth_file: str
     semantic_map_file: str | None  # read when present in the scene folder
     semantic_ray_file: str | None
+    semantic_rays_required: bool  # else read when present
+    semantic_ray_labels: tuple[int, ...] | None  # file code -> floorplan label id (None: same)
     ray_sign: int
 
     def poses_to_internal(self, raw: np.ndarray, wh: tuple[int, int], resolution: float) -> np.ndarray:
@@ -101,6 +105,24 @@ class Layout:
         p[:, 2] = np.mod(self.theta_sign * p[:, 2], TWO_PI)
         return p
 
+    def ray_labels_to_internal(self, codes: np.ndarray) -> np.ndarray:
+        """Semantic ray codes of the file -> :mod:`cf2loc_jax.floorplan` label ids."""
+        codes = codes.astype(np.int64)
+        if self.semantic_ray_labels is None:
+            return codes.astype(np.int32)
+        return np.asarray(self.semantic_ray_labels, np.int32)[codes]
+
+    def ray_labels_from_internal(self, labels: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`ray_labels_to_internal` (what a writer of this layout stores)."""
+        labels = np.asarray(labels, np.int64)
+        if self.semantic_ray_labels is None:
+            return labels
+        inverse = {lab: code for code, lab in enumerate(self.semantic_ray_labels)}
+        bad = sorted(set(labels.ravel().tolist()) - set(inverse))
+        if bad:
+            raise ValueError(f"layout {self.name} stores no ray label {bad}")
+        return np.vectorize(inverse.__getitem__)(labels)
+
     def poses_from_internal(self, poses: np.ndarray, wh: tuple[int, int], resolution: float) -> np.ndarray:
         """Inverse of :meth:`poses_to_internal` (what a writer of this layout stores)."""
         p = np.array(poses[:, :3], dtype=np.float64)
@@ -113,15 +135,18 @@ class Layout:
         return p
 
 
+# SemRayLoc's ObjectType (0 wall, 1 window, 2 door, 3 unknown) as floorplan label ids.
+SEMRAYLOC_RAY_LABELS = (floorplan.LABEL_WALL, floorplan.LABEL_WINDOW, floorplan.LABEL_DOOR, floorplan.LABEL_OTHER)
+
 LAYOUTS: dict[str, Layout] = {
     "s3d": Layout("s3d", "poses_map.txt", "imgs", "map.png", 0.02, False, "top_left", 1.0,
-                  "depth40.txt", "floorplan_semantic.png", None, 1),
+                  "depth40.txt", "floorplan_semantic.png", "semantic40.txt", False, None, 1),
     "gibson": Layout("gibson", "poses.txt", "rgb", "map.png", 0.01, True, "center", 1.0,
-                     "depth40.txt", None, None, 1),
+                     "depth40.txt", None, None, False, None, 1),
     "zind": Layout("zind", "poses_map.txt", "rgb", "map.png", 0.01, False, "top_left", 1.0,
-                   "depth40.txt", "floorplan_semantic.png", None, 1),
-    "semrayloc": Layout("semrayloc", "poses.txt", "rgb", "floorplan_semantic.png", 0.01, True,
-                        "top_left", -1.0, "depth.txt", "floorplan_semantic.png", "semantic.txt", -1),
+                   "depth40.txt", "floorplan_semantic.png", None, False, None, 1),
+    "semrayloc": Layout("semrayloc", "poses.txt", "rgb", "floorplan_semantic.png", 0.01, True, "top_left",
+                        -1.0, "depth.txt", "floorplan_semantic.png", "semantic.txt", True, SEMRAYLOC_RAY_LABELS, -1),
 }
 
 
@@ -321,7 +346,7 @@ class Scene:
     image_paths: tuple[str, ...]
     poses: np.ndarray  # float64 [N, 3] internal
     depth: np.ndarray  # float32 [N, D]
-    semantic_rays: np.ndarray | None  # int32 [N, D]
+    semantic_rays: np.ndarray | None  # int32 [N, D] floorplan label ids
     pose_lines: tuple[int, ...]  # line number of each pose in the pose file
 
     def __len__(self) -> int:
@@ -361,10 +386,16 @@ def scan_scene(root: Path, name: str, layout: Layout, resolution: float | None =
     problems += depth_problems
     sem_rays = None
     counts = {"images": len(images), "poses": len(raw_poses), "depth rows": len(depth)}
-    if layout.semantic_ray_file is not None:
-        sem_rays, _, sem_problems = read_table(d / layout.semantic_ray_file, name, 1, "semantic ray")
+    ray_path = d / layout.semantic_ray_file if layout.semantic_ray_file else None
+    if ray_path is not None and (layout.semantic_rays_required or ray_path.is_file()):
+        sem_rays, ray_lines, sem_problems = read_table(ray_path, name, 1, "semantic ray")
         problems += sem_problems
         counts["semantic ray rows"] = len(sem_rays)
+        n_codes = len(layout.semantic_ray_labels) if layout.semantic_ray_labels else floorplan.NUM_LABELS
+        for row, line in zip(sem_rays, ray_lines):
+            if not np.all((row == np.round(row)) & (row >= 0) & (row < n_codes)):
+                problems.append(Problem(name, str(ray_path), f"semantic ray classes must be integers 0..{n_codes - 1}", line))
+                break
     if not problems and len(set(counts.values())) != 1:
         summary = ", ".join(f"{k}={v}" for k, v in counts.items())
         problems.append(Problem(name, str(d), f"mismatched sample counts: {summary}"))
@@ -381,7 +412,7 @@ def scan_scene(root: Path, name: str, layout: Layout, resolution: float | None =
         image_paths=tuple(str(p) for p in images),
         poses=layout.poses_to_internal(raw_poses, wh, res),
         depth=depth.astype(np.float32),
-        semantic_rays=None if sem_rays is None else sem_rays.astype(np.int32),
+        semantic_rays=None if sem_rays is None else layout.ray_labels_to_internal(sem_rays),
         pose_lines=tuple(pose_lines),
     )
     return scene, []
@@ -433,7 +464,7 @@ class Sample:
     resolution: float  # m/px of the map
     depth: np.ndarray  # float32 [D] metres, column 0 = image left
     ray_sign: int  # column j looks along theta + ray_sign * rays.column_angles()[j]
-    semantic_rays: np.ndarray | None  # int32 [D] SemRayLoc ray classes
+    semantic_rays: np.ndarray | None  # int32 [D] floorplan label id of what each ray hits
     scene: str
     frame: int  # index in the scene's sorted image list
     image_path: str

@@ -68,7 +68,8 @@ def write_scene(
     theta)``; ``depth``: ``[N, D]`` metres (written as given); ``map_gray``: uint8 ``[H, W]``
     (``map.png``; unused by ``semrayloc``, whose map is the semantic one); ``semantic``: uint8
     RGB colour map of the same size (required by ``semrayloc``, optional for ``s3d``/``zind``);
-    ``semantic_rays``: ``[N, D]`` ray classes (``semrayloc`` only, required there).
+    ``semantic_rays``: ``[N, D]`` floorplan label ids of the ray hits (required by ``semrayloc``,
+    optional for ``s3d``; stored in the layout's codes).
     """
     spec = layout if isinstance(layout, Layout) else get_layout(layout)
     res = float(resolution if resolution is not None else spec.resolution)
@@ -83,8 +84,10 @@ def write_scene(
         raise ValueError(f"layout {spec.name} needs {'semantic' if map_is_semantic else 'map_gray'}")
     if semantic is not None and spec.semantic_map_file is None:
         raise ValueError(f"layout {spec.name} has no semantic map")
-    if (semantic_rays is None) != (spec.semantic_ray_file is None):
-        raise ValueError(f"layout {spec.name} {'needs' if spec.semantic_ray_file else 'has no'} semantic rays")
+    if semantic_rays is not None and spec.semantic_ray_file is None:
+        raise ValueError(f"layout {spec.name} has no semantic rays")
+    if semantic_rays is None and spec.semantic_rays_required:
+        raise ValueError(f"layout {spec.name} needs semantic rays")
     names = list(image_names) if image_names is not None else default_image_names(spec, n)
     h, w = main_map.shape[:2]
 
@@ -107,7 +110,8 @@ def write_scene(
         (tmp / spec.pose_file).write_text(_rows(stored), encoding="utf-8")
         (tmp / spec.depth_file).write_text(_rows(depth), encoding="utf-8")
         if semantic_rays is not None:
-            text = "".join(" ".join(str(int(v)) for v in row) + "\n" for row in np.asarray(semantic_rays))
+            codes = spec.ray_labels_from_internal(semantic_rays)
+            text = "".join(" ".join(str(int(v)) for v in row) + "\n" for row in codes)
             (tmp / spec.semantic_ray_file).write_text(text, encoding="utf-8")
         if final.exists():
             shutil.rmtree(final)
