@@ -21,7 +21,7 @@ from PIL import Image
 
 from cf2loc_jax import floorplan, geometry
 from cf2loc_jax.data.config import DataConfig
-from cf2loc_jax.data.layouts import FrameDataset
+from cf2loc_jax.data.layouts import FrameDataset, Scene
 from cf2loc_jax.errors import InputError
 
 UINT8_MAX = np.float32(255.0)
@@ -164,61 +164,66 @@ def _rotated(src: np.ndarray, pose: np.ndarray, k: int) -> tuple[np.ndarray, np.
 
 
 @dataclasses.dataclass(frozen=True)
-class Stage1Transform:
-    """Frame index -> stage-1 sample (see the module docstring)."""
+class FrameTransform:
+    """Frame index -> sample: the fields both stages share (image, pose and ``wh`` after the
+    rot90 augmentation, resolution, ``rot_k``, ``frame_id``) plus the stage's own."""
 
     dataset: FrameDataset
     config: DataConfig
     training: bool
 
+    def source(self, scene_index: int) -> np.ndarray:
+        """The map the stage rotates with the pose."""
+        raise NotImplementedError
+
+    def fields(self, src: np.ndarray, pose: np.ndarray, scene: Scene, frame: int, rng: np.random.Generator) -> dict:
+        """The stage's own fields, from the rotated map and pose."""
+        raise NotImplementedError
+
     def __call__(self, index, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        cfg, ds = self.config, self.dataset
+        ds = self.dataset
         s, f = ds.locate(int(index))
         scene = ds.scenes[s]
-        k = sample_rot90(rng, cfg) if self.training else 0
-        src, pose = _rotated(floorplan_source(ds, s, cfg.floorplan_representation), scene.poses[f], k)
+        k = sample_rot90(rng, self.config) if self.training else 0
+        src, pose = _rotated(self.source(s), scene.poses[f], k)
         h, w = src.shape[:2]
         return {
-            "image": prepare_image(ds.read_image(int(index)), cfg),
-            "floorplan": floorplan_input(src, cfg.floorplan_size, cfg.floorplan_representation),
+            "image": prepare_image(ds.read_image(int(index)), self.config),
             "pose": pose.astype(np.float32),
             "wh": np.array([w, h], np.float32),
-            "depth": scene.depth[f],
             "resolution": np.float32(scene.resolution),
             "rot_k": np.int32(k),
             "frame_id": np.int32(index),
+            **self.fields(src, pose, scene, f, rng),
         }
 
 
-@dataclasses.dataclass(frozen=True)
-class Stage2Transform:
-    """Frame index -> stage-2 sample: jittered candidate, its crop, residual targets."""
+class Stage1Transform(FrameTransform):
+    """Stage 1: the full floorplan at ``floorplan_size`` and the depth rays."""
 
-    dataset: FrameDataset
-    config: DataConfig
-    training: bool
+    def source(self, scene_index: int) -> np.ndarray:
+        return floorplan_source(self.dataset, scene_index, self.config.floorplan_representation)
 
-    def __call__(self, index, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        cfg, ds = self.config, self.dataset
-        s, f = ds.locate(int(index))
-        scene = ds.scenes[s]
-        rep = cfg.refiner_representation
-        k = sample_rot90(rng, cfg) if self.training else 0
-        src, pose = _rotated(refiner_source(ds, s, rep), scene.poses[f], k)
+    def fields(self, src, pose, scene, frame, rng) -> dict:
+        cfg = self.config
+        return {"floorplan": floorplan_input(src, cfg.floorplan_size, cfg.floorplan_representation),
+                "depth": scene.depth[frame]}
+
+
+class Stage2Transform(FrameTransform):
+    """Stage 2: jittered candidate, the refiner crop around it, residual and score targets."""
+
+    def source(self, scene_index: int) -> np.ndarray:
+        return refiner_source(self.dataset, scene_index, self.config.refiner_representation)
+
+    def fields(self, src, pose, scene, frame, rng) -> dict:
+        cfg = self.config
         h, w = src.shape[:2]
         cand = sample_candidate(pose, (w, h), scene.resolution, rng, cfg)
         crop_fn = floorplan.crop_oriented if cfg.refiner_oriented_crop else floorplan.crop_axis_aligned
-        onehot = rep == "onehot"
+        onehot = cfg.refiner_representation == "onehot"
         crop = crop_fn(src, cand, scene.resolution, cfg.refiner_crop_size_m, cfg.refiner_crop_out_size,
                        nearest=onehot, border_value=floorplan.LABEL_OTHER if onehot else 255)
-        return {
-            "image": prepare_image(ds.read_image(int(index)), cfg),
-            "local_map": local_map_input(crop, rep),
-            "pose": pose.astype(np.float32),
-            "candidate": cand.astype(np.float32),
-            "wh": np.array([w, h], np.float32),
-            **refiner_targets(pose, cand, scene.resolution, cfg),
-            "resolution": np.float32(scene.resolution),
-            "rot_k": np.int32(k),
-            "frame_id": np.int32(index),
-        }
+        return {"local_map": local_map_input(crop, cfg.refiner_representation),
+                "candidate": cand.astype(np.float32),
+                **refiner_targets(pose, cand, scene.resolution, cfg)}
