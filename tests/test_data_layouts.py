@@ -185,6 +185,10 @@ def test_two_scenes_index_globally(tmp_path):
     assert len(ds) == 9 and ds.locate(0) == (0, 0) and ds.locate(5) == (1, 0) and ds.locate(8) == (1, 3)
     assert ds[5].scene == "scene_0001_floor_01"
     assert ds[0].image_path.endswith("00000-0.jpg")
+    jpg = Path(ds[6].image_path)
+    jpg.write_bytes(jpg.read_bytes()[:200])  # a truncated JPEG
+    with pytest.raises(InputError, match=r"00000-1.jpg: cannot decode image"):
+        ds[6]
     with pytest.raises(IndexError):
         ds.locate(9)
 
