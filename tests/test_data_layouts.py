@@ -18,6 +18,9 @@ from cf2loc_jax import rays
 from cf2loc_jax.data import layouts as L
 from cf2loc_jax.data import writer as W
 from cf2loc_jax.errors import InputError
+from cf2loc_jax.synthetic.houses import PRESETS
+from cf2loc_jax.synthetic.render import Camera
+from cf2loc_jax.synthetic.writer import DatasetSpec, write_dataset
 
 LAYOUT_NAMES = ("s3d", "gibson", "zind", "semrayloc")
 S3D_RES = 0.02
@@ -62,15 +65,31 @@ def write_demo_dataset(root: Path, layout: str, scenes: dict[str, dict], splits:
 
 
 @pytest.fixture(scope="module")
-def scene():
-    return demo_scene()
+def synthetic_s3d(tmp_path_factory):
+    """One scene of the synthetic world, in the S3D layout its generator writes."""
+    root = tmp_path_factory.mktemp("synthetic") / "s3d"
+    spec = DatasetSpec(scenes=1, views_per_scene=6, seed=0, camera=Camera(24, 40), house=PRESETS["small"],
+                       val_fraction=0.0, test_fraction=0.0)
+    write_dataset(root, spec, progress=False)
+    return root
 
 
 @pytest.fixture(scope="module")
-def four_layouts(tmp_path_factory, scene):
-    """The same scene in every layout (PNG images everywhere, so pixels compare exactly)."""
-    out = {}
-    for name in LAYOUT_NAMES:
+def scene(synthetic_s3d):
+    """The synthetic scene's arrays as the s3d reader gives them."""
+    ds = L.open_dataset(synthetic_s3d, "s3d", "train")
+    samples = [ds[i] for i in range(len(ds))]
+    return dict(map_gray=samples[0].map_gray, semantic=samples[0].semantic, images=[s.image for s in samples],
+                poses=np.stack([s.pose for s in samples]), depth=np.stack([s.depth for s in samples]),
+                semantic_rays=np.stack([s.semantic_rays for s in samples]))
+
+
+@pytest.fixture(scope="module")
+def four_layouts(tmp_path_factory, synthetic_s3d, scene):
+    """The synthetic s3d scene, and the same scene written by us in the three other layouts
+    (PNG images everywhere, so pixels compare exactly)."""
+    out = {"s3d": synthetic_s3d}
+    for name in LAYOUT_NAMES[1:]:
         root = tmp_path_factory.mktemp(name)
         names = [f"{i // 4:05d}-{i % 4}.png" for i in range(6)] if name == "zind" else None
         write_demo_dataset(root, name, {"scene_00000": scene}, {"train": ["scene_00000"], "val": [], "test": []}, names)
@@ -81,7 +100,7 @@ def four_layouts(tmp_path_factory, scene):
 # --------------------------------------------------------------------------- same sample everywhere
 
 
-def test_one_scene_in_four_layouts_loads_to_the_same_samples(four_layouts, scene):
+def test_one_synthetic_scene_in_four_layouts_loads_to_the_same_samples(four_layouts, scene):
     loaded = {name: L.open_dataset(root, name, "train") for name, root in four_layouts.items()}
     for name, ds in loaded.items():
         assert len(ds) == 6, name
@@ -121,7 +140,8 @@ def test_files_follow_each_layouts_convention(four_layouts, scene):
         return np.array([[float(v) for v in line.split()[:k]] for line in Path(path).read_text().splitlines()])
 
     s3d = first_cols(four_layouts["s3d"] / "scene_00000" / "poses_map.txt", 5)
-    np.testing.assert_allclose(s3d[:, :3], p, atol=1e-9)  # pixels, theta as is; + roll pitch
+    np.testing.assert_allclose(s3d[:, :2], p[:, :2], atol=1e-9)  # pixels; theta as is (wrapped); roll pitch
+    np.testing.assert_allclose(np.mod(s3d[:, 2], 2 * math.pi), p[:, 2], atol=1e-9)
     assert (four_layouts["s3d"] / "scene_00000" / "imgs" / "000.png").is_file()
     gib = first_cols(four_layouts["gibson"] / "scene_00000" / "poses.txt")
     np.testing.assert_allclose(gib[:, 0] / 0.01 + w / 2, p[:, 0], atol=1e-9)  # F3Loc: x / 0.01 + w / 2
@@ -136,7 +156,7 @@ def test_files_follow_each_layouts_convention(four_layouts, scene):
     semrayloc_code = {F.LABEL_WALL: 0, F.LABEL_WINDOW: 1, F.LABEL_DOOR: 2, F.LABEL_OTHER: 3}  # ObjectType
     np.testing.assert_array_equal(codes, np.vectorize(semrayloc_code.get)(scene["semantic_rays"]))
     s3d_rays = first_cols(four_layouts["s3d"] / "scene_00000" / "semantic40.txt", 40)
-    np.testing.assert_array_equal(s3d_rays, scene["semantic_rays"])  # label ids as the synthetic world writes
+    np.testing.assert_array_equal(s3d_rays, scene["semantic_rays"])  # label ids, as the synthetic world writes
     assert not (four_layouts["semrayloc"] / "scene_00000" / "map.png").exists()
 
 
