@@ -7,7 +7,7 @@ them (checked against F3Loc, SemRayLoc and the official ``scripts/prepare_zind.p
 layout     pose file      rgb   map file               m/px   unit   origin    theta depth file   rays
 ========== ============== ===== ====================== ====== ====== ========= ===== ============ ====
 s3d        poses_map.txt  imgs  map.png                0.02   px     -         +1    depth40.txt  +1
-gibson     poses.txt      rgb   map.png                0.01   m      map centre +1   depth40.txt  +1
+gibson     poses.txt      rgb   map.png                0.01   m      centre    +1    depth40.txt  +1
 zind       poses_map.txt  rgb   map.png                0.01   px     -         +1    depth40.txt  +1
 semrayloc  poses.txt      rgb   floorplan_semantic.png 0.01   m      top-left  -1    depth.txt    -1
 ========== ============== ===== ====================== ====== ====== ========= ===== ============ ====
