@@ -116,7 +116,8 @@ class BatchLoader:
         if self._iter is None:
             self._iter = self._start()
         batch = next(self._iter)
-        out = {k: np.array(v) for k, v in batch.items()}  # plain arrays, off grain's shared memory
+        # Copies, so grain's shared memory is freed now, not when (or after) the caller drops them.
+        out = {k: np.array(v) for k, v in batch.items()}
         del batch
         self._check(out)
         self._next += 1
