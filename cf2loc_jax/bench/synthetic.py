@@ -29,20 +29,24 @@ QUICKSTART_SIZE = (180, 320)
 
 def _throughput(size, scenes, views, workers, preset, repeats) -> dict:
     spec = DatasetSpec(scenes=scenes, views_per_scene=views, seed=0, camera=Camera(*size), house=PRESETS[preset])
-    rates = []
+    rates, cpu_ms = [], []
     root = tempfile.mkdtemp(prefix="cf2loc-bench-synthetic-")
     try:
         for r in range(repeats):
             out = os.path.join(root, f"run{r}")
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             write_dataset(out, spec, workers=workers, progress=False)
             rates.append(scenes * views / (time.perf_counter() - t0))
+            cpu_ms.append((time.process_time() - c0) * 1e3 / (scenes * views))
             shutil.rmtree(out)
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    return {"images_per_s_median": round(statistics.median(rates), 2), "images_per_s_all": [round(v, 2) for v in rates],
-            "image_size": list(size), "scenes": scenes, "views_per_scene": views, "workers": workers,
-            "preset": preset, "repeats": repeats}
+    res = {"images_per_s_median": round(statistics.median(rates), 2), "images_per_s_all": [round(v, 2) for v in rates],
+           "image_size": list(size), "scenes": scenes, "views_per_scene": views, "workers": workers,
+           "preset": preset, "repeats": repeats, "load_average_1min": round(os.getloadavg()[0], 2)}
+    if workers == 1:  # CPU time per image, all included: independent of other load on the machine
+        res["cpu_ms_per_image_median"] = round(statistics.median(cpu_ms), 2)
+    return res
 
 
 def _per_image_costs(size, views) -> dict:
@@ -81,6 +85,7 @@ def run(quick: bool) -> dict:
         "full_size_1_worker": full_1,
         "full_size_all_cores": full_n,
         "quickstart_size_all_cores": small,
+        "ideal_images_per_s_all_cores_from_cpu_time": round(cores * 1e3 / full_1["cpu_ms_per_image_median"], 2),
         "per_image_costs_360x640": _per_image_costs(FULL_SIZE, 8 if quick else 30),
         "cores": cores,
     }

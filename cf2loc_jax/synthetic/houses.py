@@ -683,11 +683,12 @@ def _try_house(rng: np.random.Generator, cfg: HouseConfig) -> House | None:
         seg = _door_on(rng, piece, cfg, t, lambda s: s)
         if seg is None:
             return False
-        segs = [seg]
+        segs = [to_m(seg)]
         if mirror_too:
-            segs.append(_transform_points(seg, kind, w * g, h * g))
-        for s in segs:
-            doors.append(to_m(s))
+            segs.append(to_m(_transform_points(seg, kind, w * g, h * g)))
+        if any(_doors_clash(s, d) for s in segs for d in doors):
+            return False
+        doors.extend(segs)
         return True
 
     def union(pair):
@@ -772,6 +773,16 @@ def _try_house(rng: np.random.Generator, cfg: HouseConfig) -> House | None:
         window_top=float(min(rng.uniform(*cfg.window_top_m), ceiling - 0.2)),
         symmetry=symmetry,
     )
+
+
+def _doors_clash(a: np.ndarray, b: np.ndarray, gap: float = 0.3) -> bool:
+    """Whether two door segments lie on one wall line with less than ``gap`` between them."""
+    axis = 0 if abs(a[0, 0] - a[1, 0]) < 1e-9 else 1  # 0: vertical door (constant x)
+    if abs(b[0, axis] - b[1, axis]) > 1e-9 or abs(a[0, axis] - b[0, axis]) > 1e-6:
+        return False
+    o = 1 - axis
+    (a0, a1), (b0, b1) = sorted(a[:, o]), sorted(b[:, o])
+    return a0 < b1 + gap and b0 < a1 + gap
 
 
 def _copy_pair(pair, base: _Layout, copy_room: np.ndarray) -> tuple[int, int]:
