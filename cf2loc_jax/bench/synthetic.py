@@ -73,7 +73,7 @@ def _per_image_costs(size, views) -> dict:
 
 def run(quick: bool) -> dict:
     cores = os.cpu_count() or 1
-    scenes, views, repeats = (2, 8, 1) if quick else (4, 20, 3)
+    scenes, views, repeats = (2, 8, 1) if quick else (8, 12, 3)  # enough scenes to balance workers
     full_1 = _throughput(FULL_SIZE, scenes, views, 1, "default", repeats)
     full_n = _throughput(FULL_SIZE, scenes, views, cores, "default", repeats) if cores > 1 else full_1
     small = _throughput(QUICKSTART_SIZE, scenes, views, cores, "small", repeats)
