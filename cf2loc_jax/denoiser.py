@@ -8,7 +8,7 @@ centre in each particle's frame ``[local_x, local_y, dist, dist**2]``, each with
 residuals and an FFN; head ``LN -> Linear -> GELU -> Linear(4)``. Particles never attend to each
 other, so the particle axis is just a token axis.
 
-Relative-pose features by coordinate convention:
+Relative-pose features by coordinate convention (:class:`RelativePose`):
 ``legacy_normalized_v0`` uses the normalised map coordinates directly; ``metric_cell_center_v1``
 converts the offsets to metres (``* wh / 2 * map_res``), clips them to ``metric_relative_max_m``
 and divides by ``metric_relative_scale_m``.
@@ -19,6 +19,7 @@ computes them once per query, and the sampler reuses them across steps.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import chex
@@ -70,35 +71,44 @@ def _normalize(v: jax.Array, eps: float = 1e-6) -> jax.Array:
     return v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), eps)
 
 
-def relative_pose_features(
-    state: jax.Array,
-    coords: jax.Array,
-    wh: jax.Array,
-    map_res: jax.Array | float,
-    convention: str,
-    max_m: float = 20.0,
-    scale_m: float = 5.0,
-) -> jax.Array:
-    """Each map token's centre in each particle's frame: ``[B, P, N, 4]`` =
-    ``[local_x, local_y, dist, dist**2]`` (see the module docstring for the conventions)."""
-    b = state.shape[0]
-    angle = _normalize(state[..., 2:4])
-    sin_t, cos_t = angle[..., 0:1], angle[..., 1:2]  # [B, P, 1]
-    delta = coords[None, None] - state[..., None, :2]  # [B, P, N, 2]
-    if convention == METRIC_CONVENTION:
-        res = jnp.broadcast_to(jnp.asarray(map_res, state.dtype), (b,)).reshape(b, 1, 1, 1)
-        delta = delta * wh.astype(state.dtype).reshape(b, 1, 1, 2) * 0.5 * res
-    elif convention != LEGACY_CONVENTION:
-        raise ValueError(f"coordinate convention must be one of {CONVENTIONS}, got {convention!r}")
-    dx, dy = delta[..., 0], delta[..., 1]
-    local_x = cos_t * dx + sin_t * dy
-    local_y = -sin_t * dx + cos_t * dy
-    dist = jnp.sqrt(dx * dx + dy * dy + 1e-8)
-    if convention == METRIC_CONVENTION:
-        local_x = jnp.clip(local_x, -max_m, max_m) / scale_m
-        local_y = jnp.clip(local_y, -max_m, max_m) / scale_m
-        dist = jnp.clip(dist, 0.0, max_m) / scale_m
-    return jnp.stack([local_x, local_y, dist, dist * dist], axis=-1)
+@dataclasses.dataclass(frozen=True)
+class RelativePose:
+    """How a particle sees each map token: ``[local_x, local_y, dist, dist**2]`` in its frame.
+
+    ``legacy_normalized_v0`` uses normalised map coordinates as they are; ``metric_cell_center_v1``
+    converts the offsets to metres, clips them to ``max_m`` and divides by ``scale_m``.
+    """
+
+    convention: str = LEGACY_CONVENTION
+    max_m: float = 20.0  # diffusion_metric_relative_max_m
+    scale_m: float = 5.0  # diffusion_metric_relative_scale_m
+
+    def __post_init__(self):
+        if self.convention not in CONVENTIONS:
+            raise ValueError(f"coordinate convention must be one of {CONVENTIONS}, got {self.convention!r}")
+
+    def features(
+        self, state: jax.Array, coords: jax.Array, wh: jax.Array, map_res: jax.Array | float
+    ) -> jax.Array:
+        """``state [B, P, 4]``, token ``coords [N, 2]``, ``wh [B, 2]`` px, ``map_res`` m/px
+        (scalar or ``[B]``) -> ``[B, P, N, 4]``."""
+        b = state.shape[0]
+        angle = _normalize(state[..., 2:4])
+        sin_t, cos_t = angle[..., 0:1], angle[..., 1:2]  # [B, P, 1]
+        delta = coords[None, None] - state[..., None, :2]  # [B, P, N, 2]
+        metric = self.convention == METRIC_CONVENTION
+        if metric:
+            res = jnp.broadcast_to(jnp.asarray(map_res, state.dtype), (b,)).reshape(b, 1, 1, 1)
+            delta = delta * wh.astype(state.dtype).reshape(b, 1, 1, 2) * 0.5 * res
+        dx, dy = delta[..., 0], delta[..., 1]
+        local_x = cos_t * dx + sin_t * dy
+        local_y = -sin_t * dx + cos_t * dy
+        dist = jnp.sqrt(dx * dx + dy * dy + 1e-8)
+        if metric:
+            local_x = jnp.clip(local_x, -self.max_m, self.max_m) / self.scale_m
+            local_y = jnp.clip(local_y, -self.max_m, self.max_m) / self.scale_m
+            dist = jnp.clip(dist, 0.0, self.max_m) / self.scale_m
+        return jnp.stack([local_x, local_y, dist, dist * dist], axis=-1)
 
 
 class PoseMapCrossAttention(nn.Module):
@@ -107,9 +117,7 @@ class PoseMapCrossAttention(nn.Module):
     dim: int
     num_heads: int
     dropout: float
-    convention: str
-    metric_relative_max_m: float = 20.0
-    metric_relative_scale_m: float = 5.0
+    relative: RelativePose
 
     def setup(self):
         if self.dim % self.num_heads:
@@ -132,37 +140,22 @@ class PoseMapCrossAttention(nn.Module):
         key, value = kv
         q = split_heads(self.query(pose_tokens), self.num_heads)  # [B, H, P, D]
         chex.assert_equal_shape_prefix([q, key], 2)
-        rel = relative_pose_features(
-            state,
-            coords,
-            wh,
-            map_res,
-            self.convention,
-            self.metric_relative_max_m,
-            self.metric_relative_scale_m,
-        )
+        rel = self.relative.features(state, coords, wh, map_res)
         bias = self.relative_bias(rel).transpose(0, 3, 1, 2)  # [B, H, P, N]
         probs = self.attn_dropout(attention_weights(q, key, bias), deterministic=not train)
         return self.output(merge_heads(jnp.matmul(probs, value)))
 
 
 class DenoiserBlock(nn.Module):
+    """Cross-attention with a post-LN residual, then an FFN with a post-LN residual."""
+
     dim: int
     num_heads: int
     dropout: float
-    convention: str
-    metric_relative_max_m: float = 20.0
-    metric_relative_scale_m: float = 5.0
+    relative: RelativePose
 
     def setup(self):
-        self.cross_attn = PoseMapCrossAttention(
-            self.dim,
-            self.num_heads,
-            self.dropout,
-            self.convention,
-            self.metric_relative_max_m,
-            self.metric_relative_scale_m,
-        )
+        self.cross_attn = PoseMapCrossAttention(self.dim, self.num_heads, self.dropout, self.relative)
         self.cross_norm = LayerNorm()
         self.ffn = MLP(4 * self.dim, self.dim, self.dropout)
         self.ffn_norm = LayerNorm()
@@ -186,9 +179,7 @@ class PoseDenoiser(nn.Module):
     num_layers: int = 2
     dropout: float = 0.1
     fourier_bands: int = 4
-    convention: str = LEGACY_CONVENTION
-    metric_relative_max_m: float = 20.0
-    metric_relative_scale_m: float = 5.0
+    relative: RelativePose = RelativePose()
 
     def setup(self):
         d = self.feature_dim
@@ -196,14 +187,7 @@ class PoseDenoiser(nn.Module):
         self.time_embedding = MLP(2 * d, d)
         self.image_global_projection = Linear(d)
         self.blocks = [
-            DenoiserBlock(
-                d,
-                self.num_heads,
-                self.dropout,
-                self.convention,
-                self.metric_relative_max_m,
-                self.metric_relative_scale_m,
-            )
+            DenoiserBlock(d, self.num_heads, self.dropout, self.relative)
             for _ in range(self.num_layers)
         ]
         self.output_norm = LayerNorm()

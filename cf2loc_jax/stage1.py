@@ -24,7 +24,7 @@ import flax.linen as nn
 import flax.struct
 import jax
 
-from cf2loc_jax.denoiser import MapKV, PoseDenoiser
+from cf2loc_jax.denoiser import MapKV, PoseDenoiser, RelativePose
 from cf2loc_jax.encoders.image_encoder import BACKBONES, ImageEncoder
 from cf2loc_jax.encoders.map_encoder import (
     CONVENTIONS,
@@ -171,9 +171,9 @@ class Stage1Model(nn.Module):
             num_layers=c.denoiser_layers,
             dropout=c.dropout,
             fourier_bands=c.pose_fourier_bands,
-            convention=c.coordinate_convention,
-            metric_relative_max_m=c.metric_relative_max_m,
-            metric_relative_scale_m=c.metric_relative_scale_m,
+            relative=RelativePose(
+                c.coordinate_convention, c.metric_relative_max_m, c.metric_relative_scale_m
+            ),
         )
 
     def backbone_features(self, image: jax.Array) -> jax.Array:

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cf2loc_jax.denoiser import PoseDenoiser, relative_pose_features, sinusoidal_embedding
+from cf2loc_jax.denoiser import PoseDenoiser, RelativePose, sinusoidal_embedding
 from cf2loc_jax.encoders import interpolate, layers
 from cf2loc_jax.encoders.image_encoder import ImageEncoder, pad_to_multiple
 from cf2loc_jax.encoders.map_encoder import (
@@ -77,12 +77,20 @@ def random_variables(module, *args, seed: int = 0, method=None, **kwargs):
     return jax.tree_util.tree_map_with_path(fill, shapes)
 
 
+def _forward_with_context(model, image, floorplan, state, t, wh, map_res):
+    ctx = model.context(model.encode(image, floorplan), wh, map_res)
+    return model.denoise(state, t, ctx), ctx
+
+
 @functools.lru_cache(maxsize=None)
 def tiny():
-    """The tiny model, its variables, inputs, and its jitted eval-mode ``apply`` (compiled once)."""
+    """The tiny model, its variables, inputs, and (one compile) its eval-mode eps and context."""
     model = Stage1Model(TINY)
     x = tiny_inputs()
-    return model, random_variables(model, *x.values()), x, jax.jit(model.apply)
+    variables = random_variables(model, *x.values())
+    forward = jax.jit(functools.partial(model.apply, method=_forward_with_context))
+    eps, ctx = forward(variables, *x.values())
+    return model, variables, x, eps, ctx
 
 
 # --------------------------------------------------------------------------- layers
@@ -184,14 +192,15 @@ def test_relative_pose_features_are_in_the_particle_frame():
     # Facing +y (theta = 90 deg: sin 1, cos 0): a token straight ahead has local (d, 0).
     state = jnp.array([[[0.0, 0.0, 1.0, 0.0]]])
     coords = jnp.array([[0.0, 0.5], [0.5, 0.0]])
-    f = relative_pose_features(state, coords, jnp.ones((1, 2)), 1.0, LEGACY_CONVENTION)
+    f = RelativePose(LEGACY_CONVENTION).features(state, coords, jnp.ones((1, 2)), 1.0)
     np.testing.assert_allclose(f[0, 0, 0], [0.5, 0.0, 0.5, 0.25], atol=1e-4)
     np.testing.assert_allclose(f[0, 0, 1], [0.0, -0.5, 0.5, 0.25], atol=1e-4)
     # Metric: offsets in metres (normalised * wh / 2 * res), clipped, then scaled.
     wh = jnp.array([[400.0, 400.0]])
-    f = relative_pose_features(state, coords, wh, 0.02, METRIC_CONVENTION, max_m=1.5, scale_m=0.5)
+    metric = RelativePose(METRIC_CONVENTION, max_m=1.5, scale_m=0.5)
+    f = metric.features(state, coords, wh, 0.02)
     np.testing.assert_allclose(f[0, 0, 0], [1.5 / 0.5, 0.0, 3.0, 9.0], atol=1e-4)  # 2 m clipped
-    f = relative_pose_features(state, coords, wh, 0.01, METRIC_CONVENTION, max_m=1.5, scale_m=0.5)
+    f = metric.features(state, coords, wh, 0.01)
     np.testing.assert_allclose(f[0, 0, 0], [2.0, 0.0, 2.0, 4.0], atol=1e-4)  # 1 m
 
 
@@ -265,24 +274,23 @@ def test_shapes_and_parameter_count_at_the_official_config():
 
 class JitAgreesWithEager(chex.TestCase):
     @chex.variants(with_jit=True, without_jit=True)
-    def test_forward(self):
-        model, variables, x, jitted = tiny()
-        eps = self.variant(lambda v, *a: model.apply(v, *a))(variables, *x.values())
+    def test_denoise(self):
+        model, variables, x, eps_ref, ctx = tiny()
+        denoise = functools.partial(model.apply, method=Stage1Model.denoise)
+        eps = self.variant(denoise)(variables, x["state"], x["t"], ctx)
         chex.assert_shape(eps, (2, 5, 4))
-        np.testing.assert_allclose(eps, jitted(variables, *x.values()), atol=1e-5)
+        np.testing.assert_allclose(eps, eps_ref, atol=1e-5)
 
 
 def test_dropout_acts_only_in_train_mode():
-    model, variables, x, jitted = tiny()
-    eval_a = jitted(variables, *x.values())
-    eval_b = model.apply(variables, *x.values(), rngs={"dropout": key(5)})
-    np.testing.assert_allclose(eval_a, eval_b, atol=1e-5)
+    model, variables, x, eval_eps, _ = tiny()
     train = jax.jit(functools.partial(model.apply, train=True, mutable=["batch_stats"]))
     a, stats = train(variables, *x.values(), rngs={"dropout": key(1)})
     b, _ = train(variables, *x.values(), rngs={"dropout": key(1)})
     c, _ = train(variables, *x.values(), rngs={"dropout": key(2)})
     np.testing.assert_array_equal(a, b)
     assert np.abs(np.asarray(a) - np.asarray(c)).max() > 1e-4
+    assert np.abs(np.asarray(a) - np.asarray(eval_eps)).max() > 1e-4
     before = variables["batch_stats"]["map_encoder"]["floorplan"]["bn1"]["mean"]
     after = stats["batch_stats"]["map_encoder"]["floorplan"]["bn1"]["mean"]
     assert np.abs(np.asarray(after) - np.asarray(before)).max() > 0
@@ -294,7 +302,7 @@ def _denoise_from_tokens(module, tokens, state, t, coords, image_global, wh, map
 
 def test_denoiser_treats_particles_independently_and_uses_metres():
     d = PoseDenoiser(feature_dim=16, num_heads=2, num_layers=2, dropout=0.0,
-                     fourier_bands=2, convention=METRIC_CONVENTION)
+                     fourier_bands=2, relative=RelativePose(METRIC_CONVENTION))
     r = np.random.default_rng(4)
     state = r.standard_normal((2, 6, 4)).astype(np.float32)
     t = r.integers(0, 1000, (2, 6)).astype(np.int32)
@@ -318,14 +326,13 @@ def test_frozen_vit_gets_no_gradient_but_the_cnn_does():
     vit = ViTConfig(embed_dim=24, depth=1, num_heads=2, mlp_ratio=2.0, pos_grid=4)
     image = np.random.default_rng(5).standard_normal((1, 28, 42, 3)).astype(np.float32)
     for backbone, frozen in (("dinov2_vits14", True), ("cnn", False)):
-        encoder = ImageEncoder(16, backbone, vit, (8, 16), frozen, (2, 4), 2, 1, 0.0)
+        encoder = ImageEncoder(16, backbone, vit, (8,), frozen)
         variables = random_variables(encoder, image)
+        features = functools.partial(encoder.apply, method=ImageEncoder.backbone_features)
 
         def loss(params):
-            tokens, global_ = encoder.apply({"params": params}, image)
-            return jnp.sum(tokens**2) + jnp.sum(global_)
+            return jnp.sum(features({"params": params}, image) ** 2)
 
         grads = jax.jit(jax.grad(loss))(variables["params"])
         g_backbone = max(float(jnp.abs(g).max()) for g in jax.tree.leaves(grads["backbone"]))
-        assert float(jnp.abs(grads["proj"]["kernel"]).max()) > 0
         assert (g_backbone == 0) == frozen

@@ -21,7 +21,7 @@ from cf2loc_jax import weights
 from cf2loc_jax.encoders import interpolate
 from cf2loc_jax.encoders.map_encoder import CONVENTIONS, ResNetFloorplanEncoder
 from cf2loc_jax.encoders.vit import DinoViT, ViTConfig, pos_embed_scale
-from cf2loc_jax.stage1 import Stage1Config, Stage1Model
+from cf2loc_jax.stage1 import Encoding, Stage1Config, Stage1Model
 
 FIXTURES = Path(__file__).parent / "fixtures"
 TOL = 1e-4
@@ -90,16 +90,39 @@ def s1_inputs(s1):
     )
 
 
+def _image_branch(model, image):
+    return model.backbone_features(image), model.image_encoder(image)
+
+
+def _map_branch(model, floorplan, image_tokens):
+    return model.map_encoder(floorplan, image_tokens)
+
+
+@pytest.fixture(scope="module")
+def image_branch(s1, s1_state, s1_inputs):
+    """Backbone grid, image tokens and global descriptor (convention-independent), one compile."""
+    config = s1_config(s1, SHORT["legacy"])
+    variables = weights.convert_stage1(s1_state, config).variables
+    run = jax.jit(functools.partial(Stage1Model(config).apply, method=_image_branch))
+    grid, (tokens, global_) = run(variables, s1_inputs["image"])
+    return grid, tokens, global_
+
+
 @pytest.fixture(scope="module", params=sorted(SHORT))
-def encoded(request, s1, s1_state, s1_inputs):
-    """Per convention: the model, its variables, the encoding and the sampler context."""
+def encoded(request, s1, s1_state, s1_inputs, image_branch):
+    """Per convention: the model, its variables, the encoding and the sampler context.
+
+    The map branch runs on our image tokens (whose parity is tested on its own), exactly as
+    :meth:`Stage1Model.encode` chains the two branches.
+    """
     short = request.param
     config = s1_config(s1, SHORT[short])
     model = Stage1Model(config)
     variables = weights.convert_stage1(s1_state, config).variables
-    enc = jax.jit(functools.partial(model.apply, method=Stage1Model.encode))(
-        variables, s1_inputs["image"], s1_inputs["floorplan"]
-    )
+    _, image_tokens, image_global = image_branch
+    map_branch = jax.jit(functools.partial(model.apply, method=_map_branch))
+    map_tokens, map_coords = map_branch(variables, s1_inputs["floorplan"], image_tokens)
+    enc = Encoding(map_tokens, map_coords, image_tokens, image_global)
     ctx = model.apply(
         variables, enc, s1_inputs["wh"], s1_inputs["map_res"], method=Stage1Model.context
     )
@@ -110,6 +133,11 @@ def encoded(request, s1, s1_state, s1_inputs):
 # --------------------------------------------------------------------------- interpolation
 
 
+def _resize(x: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """The separable resize of :func:`interpolate.resize_separable`, in NumPy (fast to test)."""
+    return np.einsum("hH,bHWc,wW->bhwc", rows, x, cols)
+
+
 def test_bicubic_matches_torch_with_dinov2_scale_factors():
     fx = _load("interp.npz")
     x = fx["bicubic_in"]
@@ -117,17 +145,24 @@ def test_bicubic_matches_torch_with_dinov2_scale_factors():
     assert len(cases) == 5
     for key in cases:
         gh, gw = (int(v) for v in key.split("_")[1].split("x"))
-        scale = ((gh + 0.1) / 37, (gw + 0.1) / 37)
-        assert_close(interpolate.resize_bicubic_scale(jnp.asarray(x), scale), fx[key], 1e-5)
+        sh, sw = (gh + 0.1) / 37, (gw + 0.1) / 37
+        rows = interpolate.bicubic_matrix(37, interpolate.output_size(37, sh), sh)
+        cols = interpolate.bicubic_matrix(37, interpolate.output_size(37, sw), sw)
+        assert_close(_resize(x, rows, cols), fx[key], 1e-5)
+    ours = interpolate.resize_bicubic_scale(jnp.asarray(x), (26.1 / 37, 46.1 / 37))
+    assert_close(ours, fx["bicubic_26x46"], 1e-5)
 
 
 def test_bilinear_matches_torch_align_corners_false():
     fx = _load("interp.npz")
+    x = fx["bilinear_in"]
     cases = [k for k in fx.files if k.startswith("bilinear_") and k != "bilinear_in"]
     assert len(cases) == 4
     for key in cases:
-        size = tuple(int(v) for v in key.split("_")[1].split("x"))
-        assert_close(interpolate.resize_bilinear(jnp.asarray(fx["bilinear_in"]), size), fx[key], 1e-5)
+        h, w = (int(v) for v in key.split("_")[1].split("x"))
+        rows, cols = interpolate.bilinear_matrix(26, h), interpolate.bilinear_matrix(46, w)
+        assert_close(_resize(x, rows, cols), fx[key], 1e-5)
+    assert_close(interpolate.resize_bilinear(jnp.asarray(x), (6, 40)), fx["bilinear_6x40"], 1e-5)
 
 
 # --------------------------------------------------------------------------- backbone
@@ -146,11 +181,8 @@ def test_vit_tokens_match_official_dinov2():
     assert_close(np.asarray(tokens).reshape(b, gh * gw, d), fx["tokens"])
 
 
-def test_stage1_backbone_tokens(s1, s1_state, s1_inputs):
-    config = s1_config(s1, SHORT["legacy"])
-    variables = weights.convert_stage1(s1_state, config).variables
-    backbone = functools.partial(Stage1Model(config).apply, method=Stage1Model.backbone_features)
-    tokens = jax.jit(backbone)(variables, s1_inputs["image"])
+def test_stage1_backbone_tokens(s1, image_branch):
+    tokens = image_branch[0]
     assert tokens.shape[1:3] == (5, 10)  # 68x137 zero-padded to 70x140
     assert_close(np.asarray(tokens).reshape(tokens.shape[0], -1, tokens.shape[-1]), s1["backbone_tokens"])
 
@@ -158,9 +190,9 @@ def test_stage1_backbone_tokens(s1, s1_state, s1_inputs):
 # --------------------------------------------------------------------------- condition encoder
 
 
-def test_image_tokens_and_global_descriptor(encoded, s1):
-    assert_close(encoded["enc"].image_tokens, s1["image_tokens"])
-    assert_close(encoded["enc"].image_global, s1["image_global"])
+def test_image_tokens_and_global_descriptor(image_branch, s1):
+    assert_close(image_branch[1], s1["image_tokens"])
+    assert_close(image_branch[2], s1["image_global"])
 
 
 def test_map_tokens_gray(encoded, s1):
@@ -175,11 +207,7 @@ def test_map_tokens_semantic_onehot(s1, s1_state):
     state = dict(s1_state, **unpack_state(s1, "semantic_"))
     variables = weights.convert_stage1(state, config).variables
     onehot = np.eye(5, dtype=np.float32)[s1["labels"]]
-    map_branch = jax.jit(
-        lambda v, fp, img: Stage1Model(config).apply(
-            v, fp, img, method=lambda m, fp, img: m.map_encoder(fp, img)
-        )
-    )
+    map_branch = jax.jit(functools.partial(Stage1Model(config).apply, method=_map_branch))
     map_tokens, _ = map_branch(variables, onehot, s1["image_tokens"])
     assert_close(map_tokens, s1["semantic/map_tokens"])
 

@@ -141,4 +141,4 @@ def test_strictness_names_the_offending_keys():
     with pytest.raises(InputError, match="map_encoder.conv1.weight"):
         weights.convert_stage1(sd, semantic)
     with pytest.raises(InputError, match="DINOv2 backbone"):
-        weights.convert_stage1(sd, Stage1Config(image_backbone="cnn"))
+        weights.convert_stage1(sd, Stage1Config(image_backbone="cnn", freeze_image_backbone=False))
