@@ -23,6 +23,7 @@ import chex
 import flax.linen as nn
 import flax.struct
 import jax
+import jax.numpy as jnp
 
 from cf2loc_jax.denoiser import MapKV, PoseDenoiser, RelativePose
 from cf2loc_jax.encoders.image_encoder import BACKBONES, ImageEncoder
@@ -192,12 +193,12 @@ class Stage1Model(nn.Module):
         """Precompute the per-block map keys/values; ``wh [B, 2]``, ``map_res`` scalar or ``[B]``."""
         b = encoding.map_tokens.shape[0]
         chex.assert_shape(wh, (b, 2))
-        res = jax.numpy.broadcast_to(jax.numpy.asarray(map_res, jax.numpy.float32), (b,))
+        res = jnp.broadcast_to(jnp.asarray(map_res, jnp.float32), (b,))
         return Context(
             self.denoiser.map_kv(encoding.map_tokens),
             encoding.map_coords,
             encoding.image_global,
-            wh.astype(jax.numpy.float32),
+            wh.astype(jnp.float32),
             res,
         )
 
