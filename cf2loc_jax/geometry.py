@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import jax.numpy as jnp
 import numpy as np
 
 Array = Any  # np.ndarray | jax.Array
@@ -24,9 +23,15 @@ TWO_PI = 2.0 * math.pi
 
 
 def _xp(*arrays: Array):
-    """The array namespace for ``arrays``: NumPy when all are NumPy/Python values."""
+    """The array namespace for ``arrays``: NumPy when all are NumPy/Python values.
+
+    ``jax.numpy`` is imported only when needed, so NumPy-only users (the dataset readers, the
+    ``data.check`` CLI) do not pay JAX's import.
+    """
     if all(isinstance(a, (np.ndarray, np.generic, float, int)) for a in arrays):
         return np
+    import jax.numpy as jnp  # noqa: PLC0415 - deferred on purpose (see docstring)
+
     return jnp
 
 
@@ -49,8 +54,16 @@ def wrap_to_pi(theta: Array) -> Array:
 
 
 def angle_diff(a: Array, b: Array) -> Array:
-    """Signed smallest difference ``a - b`` in ``(-pi, pi]``."""
-    return wrap_to_pi(a - b)
+    """Signed smallest difference ``a - b`` in ``(-pi, pi]``.
+
+    The operands are wrapped to ``[0, 2*pi)`` before they are subtracted, so a broadcast
+    difference (all pairs of particles, say) needs two selects instead of a floating-point
+    modulo, which XLA evaluates slowly on the CPU.
+    """
+    xp = _xp(a, b)
+    d = wrap_angle(a) - wrap_angle(b)  # (-2*pi, 2*pi)
+    d = xp.where(d > math.pi, d - TWO_PI, d)
+    return xp.where(d <= -math.pi, d + TWO_PI, d)
 
 
 def angle_error(a: Array, b: Array) -> Array:
