@@ -23,8 +23,9 @@ import chex
 import flax.linen as nn
 import flax.struct
 import jax
+import jax.numpy as jnp
 
-from cf2loc_jax.denoiser import MapKV, PoseDenoiser
+from cf2loc_jax.denoiser import MapKV, PoseDenoiser, RelativePose
 from cf2loc_jax.encoders.image_encoder import BACKBONES, ImageEncoder
 from cf2loc_jax.encoders.map_encoder import (
     CONVENTIONS,
@@ -171,9 +172,9 @@ class Stage1Model(nn.Module):
             num_layers=c.denoiser_layers,
             dropout=c.dropout,
             fourier_bands=c.pose_fourier_bands,
-            convention=c.coordinate_convention,
-            metric_relative_max_m=c.metric_relative_max_m,
-            metric_relative_scale_m=c.metric_relative_scale_m,
+            relative=RelativePose(
+                c.coordinate_convention, c.metric_relative_max_m, c.metric_relative_scale_m
+            ),
         )
 
     def backbone_features(self, image: jax.Array) -> jax.Array:
@@ -192,12 +193,12 @@ class Stage1Model(nn.Module):
         """Precompute the per-block map keys/values; ``wh [B, 2]``, ``map_res`` scalar or ``[B]``."""
         b = encoding.map_tokens.shape[0]
         chex.assert_shape(wh, (b, 2))
-        res = jax.numpy.broadcast_to(jax.numpy.asarray(map_res, jax.numpy.float32), (b,))
+        res = jnp.broadcast_to(jnp.asarray(map_res, jnp.float32), (b,))
         return Context(
             self.denoiser.map_kv(encoding.map_tokens),
             encoding.map_coords,
             encoding.image_global,
-            wh.astype(jax.numpy.float32),
+            wh.astype(jnp.float32),
             res,
         )
 
