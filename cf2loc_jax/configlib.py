@@ -114,5 +114,10 @@ def to_json(config: ml_collections.ConfigDict) -> str:
     return json.dumps(config.to_dict(), indent=2, sort_keys=True, default=list)
 
 
+def plain(config: ml_collections.ConfigDict) -> dict:
+    """JSON-equal view (tuples as lists) for comparing a config with one read back from disk."""
+    return json.loads(to_json(config))
+
+
 def from_json(text: str) -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(json.loads(text))

@@ -22,9 +22,12 @@ def make_mesh(num_devices: int | None = None) -> Mesh:
     n = len(devices) if num_devices is None else int(num_devices)
     if not 1 <= n <= len(devices):
         raise ValueError(f"asked for {n} devices, {len(devices)} available")
+    # Auto axes: the compiler propagates shardings from in_/out_shardings (recent JAX makes
+    # ``make_mesh`` axes Explicit by default, which would put shardings into every type).
+    auto = (jax.sharding.AxisType.Auto,)
     if n == len(devices):
-        return jax.make_mesh((n,), (DATA_AXIS,))
-    return Mesh(np.asarray(devices[:n]), (DATA_AXIS,))
+        return jax.make_mesh((n,), (DATA_AXIS,), axis_types=auto)
+    return Mesh(np.asarray(devices[:n]), (DATA_AXIS,), axis_types=auto)
 
 
 def replicated(mesh: Mesh) -> NamedSharding:
@@ -50,3 +53,14 @@ def put_batch(batch: Any, mesh: Mesh) -> Any:
 
 def put_replicated(tree: Any, mesh: Mesh) -> Any:
     return jax.device_put(tree, replicated(mesh))
+
+
+def pad_rows(batch: dict, size: int) -> tuple[dict, int]:
+    """Pad every array's leading axis to ``size`` by repeating the last row (a fixed shape, so
+    the last partial batch does not recompile); returns ``(batch, number of real rows)``."""
+    n = len(next(iter(batch.values())))
+    if n > size:
+        raise ValueError(f"batch of {n} rows is larger than {size}")
+    if n == size:
+        return batch, n
+    return {k: np.concatenate([v, np.repeat(v[-1:], size - n, 0)]) for k, v in batch.items()}, n

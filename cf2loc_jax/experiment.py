@@ -1,0 +1,168 @@
+"""The experiment config: one ``ml_collections.ConfigDict`` per run, built by ``configs/*.py``.
+
+:func:`stage1_base` is the official S3D grayscale stage-1 setting
+(``configs/PoseQueryDiffusion_S3D.yaml`` of the official code, paper §4.1); experiment files
+change a few fields of it. The typed views (:func:`model_config`, :func:`data_config`, ...) turn
+sections into the dataclasses the library takes, so a wrong key or value fails early with
+one line.
+
+Sections: ``dataset`` (where and what), ``data`` (the input pipeline,
+:class:`cf2loc_jax.data.config.DataConfig`), ``model`` (:class:`cf2loc_jax.stage1.Stage1Config`),
+``diffusion``, ``modes`` (KDE / mode selection), ``optim``, ``train``, ``eval``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import ml_collections
+
+from cf2loc_jax.errors import InputError
+
+
+def _dataclass_dict(obj: Any) -> ml_collections.ConfigDict:
+    out = ml_collections.ConfigDict()
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        out[f.name] = _dataclass_dict(v) if dataclasses.is_dataclass(v) else v
+    return out
+
+
+def stage1_base() -> ml_collections.ConfigDict:
+    """Official S3D grayscale stage 1 (paper §4.1; official PoseQueryDiffusion_S3D.yaml)."""
+    from cf2loc_jax.data.config import DataConfig
+    from cf2loc_jax.stage1 import Stage1Config
+
+    c = ml_collections.ConfigDict()
+    c.stage = 1
+    c.seed = 42
+
+    c.dataset = ml_collections.ConfigDict()
+    c.dataset.layout = "s3d"
+    c.dataset.root = "datasets/Structured3D"
+    c.dataset.split_file = ""  # "" = ROOT/split.yaml
+    c.dataset.resolution = 0.0  # 0 = the layout's m/px (S3D 0.02)
+    c.dataset.train_split = "train"
+    c.dataset.val_split = "val"
+    c.dataset.test_split = "test"
+    c.dataset.val_subset_fraction = 1.0  # official ZInD configs validate on a fixed 10% subset
+    c.dataset.val_subset_seed = 42
+
+    c.data = _dataclass_dict(DataConfig())
+    c.model = _dataclass_dict(Stage1Config())
+    c.model.dav2_checkpoint = ""  # depth_anything_v2_vits.pth; "" = random ViT (tests, CPU configs)
+
+    c.diffusion = ml_collections.ConfigDict()
+    c.diffusion.train_steps = 1000  # T
+    c.diffusion.cosine_s = 0.008
+    c.diffusion.train_particles = 8
+    c.diffusion.sample_particles = 64
+    c.diffusion.sample_steps = 10
+    c.diffusion.theta_loss_weight = 1.0
+
+    c.modes = ml_collections.ConfigDict()
+    c.modes.method = "top_k"  # official pick; "mean_shift" = true KDE local maxima (paper text)
+    c.modes.k = 1
+    c.modes.sigma_m = 0.75
+    c.modes.sigma_deg = 20.0
+    c.modes.iters = 10
+    c.modes.nms_radius_m = 0.75
+    c.modes.nms_radius_deg = 20.0
+
+    c.optim = ml_collections.ConfigDict()
+    c.optim.lr = 1e-4
+    c.optim.min_lr = 1e-5
+    c.optim.weight_decay = 1e-4
+    c.optim.b1 = 0.9  # torch.optim.AdamW defaults
+    c.optim.b2 = 0.999
+    c.optim.eps = 1e-8
+    c.optim.grad_clip = 1.0
+    c.optim.schedule = "cosine_per_epoch"  # official CosineAnnealingLR stepped per epoch; or "cosine_per_step"
+    c.optim.warmup_steps = 0  # not in the official code
+
+    c.train = ml_collections.ConfigDict()
+    c.train.epochs = 30
+    c.train.max_steps = 0  # > 0 stops early (quick runs)
+    c.train.num_devices = 0  # 0 = all local devices
+    c.train.log_every_steps = 10
+    c.train.eval_every_steps = 0  # 0 = once per epoch (official)
+    c.train.checkpoint_every_steps = 1000
+    c.train.keep_checkpoints = 2
+    c.train.val_batch_size = 4
+    c.train.val_max_queries = 0  # 0 = the whole validation split
+    c.train.best_metric = "recall_le_1m"  # official model selection: val 1 m recall (<=)
+
+    c.eval = ml_collections.ConfigDict()
+    c.eval.batch_size = 4
+    c.eval.seed = 0
+    c.eval.max_queries = 0  # 0 = all
+    return c
+
+
+def _build(cls, section: ml_collections.ConfigDict | dict, name: str, drop: tuple[str, ...] = ()):
+    """``cls(**section)`` with nested dataclasses, lists as tuples, and one-line errors."""
+    values = dict(section.to_dict() if isinstance(section, ml_collections.ConfigDict) else section)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(fields) - set(drop))
+    if unknown:
+        raise InputError(f"unknown config keys in config.{name}: {', '.join(unknown)}")
+    kwargs = {}
+    for k, v in values.items():
+        if k in drop:
+            continue
+        default = fields[k].default
+        if isinstance(v, dict) and dataclasses.is_dataclass(default):
+            kwargs[k] = _build(type(default), v, f"{name}.{k}")
+        else:
+            kwargs[k] = tuple(v) if isinstance(v, list) else v
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as e:
+        raise InputError(f"config.{name}: {e}")
+
+
+def model_config(config: ml_collections.ConfigDict):
+    from cf2loc_jax.stage1 import Stage1Config
+
+    return _build(Stage1Config, config.model, "model", drop=("dav2_checkpoint",))
+
+
+def data_config(config: ml_collections.ConfigDict, batch_size: int | None = None):
+    from cf2loc_jax.data.config import DataConfig
+
+    cfg = _build(DataConfig, config.data, "data")
+    return dataclasses.replace(cfg, batch_size=batch_size) if batch_size else cfg
+
+
+def open_split(config: ml_collections.ConfigDict, split: str, progress: bool = True):
+    """The :class:`FrameDataset` of ``split`` (a name in split.yaml) of ``config.dataset``."""
+    from cf2loc_jax.data.layouts import open_dataset
+
+    d = config.dataset
+    return open_dataset(
+        d.root,
+        d.layout,
+        split,
+        split_file=d.split_file or None,
+        resolution=d.resolution or None,
+        map_cache_size=config.data.map_cache_size,
+        progress=progress,
+    )
+
+
+def build_model(config: ml_collections.ConfigDict):
+    """The stage-1 network of ``config.model``."""
+    from cf2loc_jax.stage1 import Stage1Model
+
+    return Stage1Model(model_config(config))
+
+
+def example_batch(config: ml_collections.ConfigDict, batch_size: int, num_rays: int = 40) -> dict:
+    """Zeros shaped like a stage-1 batch of ``config`` (for ``init`` and shape checks)."""
+    import numpy as np
+
+    from cf2loc_jax.data.pipeline import batch_spec
+
+    spec = batch_spec(data_config(config), 1, num_rays)
+    return {k: np.zeros((batch_size, *shape), dtype) for k, (shape, dtype) in spec.items()}

@@ -1,0 +1,118 @@
+"""Localize one photo on a floorplan: ``python -m cf2loc_jax.localize IMG FLOORPLAN --checkpoint DIR``.
+
+FLOORPLAN is a PNG/JPEG raster (S3D-style gray map or a SemRayLoc-colour semantic map, with
+``--resolution`` in m/px) or a floorplan JSON (docs/floorplan_schema.md; its resolution is in
+the file). Prints the pose (pixels, metres, degrees) and the stage-1 hypotheses as JSON and
+writes a PNG of the floorplan with the particles, the picked modes and the pose arrow.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+import sys
+from typing import Any
+
+import jax
+import numpy as np
+
+from cf2loc_jax import experiment, floorplan, runtime, viz
+from cf2loc_jax.data.layouts import gray_of, read_map_file, read_rgb
+from cf2loc_jax.data.transforms import floorplan_input, prepare_image
+from cf2loc_jax.errors import ArgumentParser, InputError, cli
+from cf2loc_jax.inference import SamplerConfig, load_stage1, query_keys, stage1_localize
+
+
+def load_floorplan(path: str, resolution: float | None, representation: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(model input source, picture background, resolution)`` for a raster or JSON floorplan.
+
+    The source is the gray map (``gray``) or the 5-class labels (``onehot``).
+    """
+    if path.lower().endswith(".json"):
+        fp = floorplan.Floorplan.from_json(path)
+        if resolution:
+            fp = fp.with_resolution(resolution)
+        gray, semantic = floorplan.render_gray(fp), floorplan.render_semantic(fp)
+        res = fp.resolution
+    else:
+        if not resolution:
+            raise InputError("a raster floorplan needs --resolution (metres per pixel)", path)
+        raw = read_map_file(path)
+        gray = gray_of(raw)
+        semantic = raw if raw.ndim == 3 else np.repeat(raw[..., None], 3, axis=-1)
+        res = float(resolution)
+    if representation == "onehot":
+        labels = floorplan.semantic_labels(semantic)
+        if not (labels == floorplan.LABEL_WALL).any():
+            raise InputError("no walls found in the semantic floorplan (walls must be black)", path)
+        return labels, semantic, res
+    if not (gray < 128).any():
+        raise InputError("no walls found in the floorplan (walls must be dark on a light background)", path)
+    return gray, gray, res
+
+
+def localize(image_path: str, floorplan_path: str, run_dir: str, resolution: float | None = None,
+             seed: int = 0, overrides: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Stage-1 localization of one photo; returns the JSON-able result (and draws nothing)."""
+    config, model, variables, meta = load_stage1(run_dir, overrides)
+    data_cfg = experiment.data_config(config)
+    src, background, res = load_floorplan(floorplan_path, resolution, data_cfg.floorplan_representation)
+    photo = read_rgb(image_path)
+    h, w = src.shape[:2]
+    batch = {
+        "image": prepare_image(photo, data_cfg)[None],
+        "floorplan": floorplan_input(src, data_cfg.floorplan_size, data_cfg.floorplan_representation)[None],
+        "wh": np.array([[w, h]], np.float32),
+        "resolution": np.array([res], np.float32),
+    }
+    sampler = SamplerConfig.from_config(config)
+    fn = jax.jit(functools.partial(stage1_localize, model, sampler=sampler))
+    out = jax.device_get(fn(variables, batch["image"], batch["floorplan"], batch["wh"], batch["resolution"],
+                            query_keys(seed, np.zeros(1, np.int64))))
+    pose = out.pose[0]
+    modes = [
+        {"pose_px": [float(v) for v in m], "pose_m": [float(m[0]) * res, float(m[1]) * res],
+         "theta_deg": math.degrees(float(m[2])), "density": float(d), "valid": bool(ok)}
+        for m, d, ok in zip(out.modes[0], out.mode_density[0], out.mode_valid[0])
+    ]
+    return {
+        "image": image_path, "floorplan": floorplan_path, "resolution": res, "checkpoint_step": meta["step"],
+        "pose": {"x_px": float(pose[0]), "y_px": float(pose[1]), "x_m": float(pose[0]) * res,
+                 "y_m": float(pose[1]) * res, "theta_rad": float(pose[2]), "theta_deg": math.degrees(float(pose[2]))},
+        "hypotheses": modes,
+        "particles_px": [[float(v) for v in p] for p in out.particles[0]],
+        "_picture": (background, photo, out.particles[0], out.modes[0][out.mode_valid[0]], pose),
+    }
+
+
+@cli
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    p = ArgumentParser(prog="cf2loc_jax.localize", description=__doc__.split("\n")[0])
+    p.add_argument("image", help="the query photo (PNG/JPEG)")
+    p.add_argument("floorplan", help="floorplan PNG/JPEG (with --resolution) or JSON")
+    p.add_argument("--checkpoint", required=True, help="run directory (from train or convert)")
+    p.add_argument("--resolution", type=float, help="metres per floorplan pixel (rasters)")
+    p.add_argument("--out", help="picture to write (default: IMAGE stem + _localized.png next to it)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--true-pose", type=float, nargs=3, metavar=("X_PX", "Y_PX", "THETA"),
+                   help="draw a known pose too (green)")
+    args, rest = p.parse_known_args(argv)
+    runtime.enable_compilation_cache()
+    bad = [a for a in rest if not a.startswith("--config.")]
+    if bad:
+        p.error(f"unrecognized arguments: {' '.join(bad)}")
+    result = localize(args.image, args.floorplan, args.checkpoint, args.resolution, args.seed, tuple(rest))
+    background, photo, particles, modes, pose = result.pop("_picture")
+    out = args.out or os.path.splitext(args.image)[0] + "_localized.png"
+    picture = viz.draw_localization(background, result["resolution"], particles=particles, modes=modes, pose=pose,
+                                    true_pose=np.asarray(args.true_pose) if args.true_pose else None, photo=photo)
+    viz.write_png(out, picture)
+    result["picture"] = out
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,310 @@
+"""Stage-1 training: ``python -m cf2loc_jax.train --config configs/NAME.py --workdir DIR [--config.x=y]``.
+
+One pure update function (``train_step``), jitted once with donation and explicit shardings over
+a ``('data',)`` mesh: the global batch is split across devices, parameters and optimizer state
+are replicated (one device is the trivial mesh). AdamW, cosine LR from ``optim.lr`` to
+``optim.min_lr`` (per epoch, as the official ``CosineAnnealingLR``), weight decay, global-norm
+clipping; the frozen image backbone gets no updates. Orbax keeps the latest checkpoints (with
+the input iterator's state, so a resumed run sees exactly the batches it would have seen) and
+the best one by validation recall; metrics go to ``DIR/metrics.jsonl``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+import sys
+import time
+from typing import Any, Callable
+
+import flax
+import flax.struct
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from cf2loc_jax import checkpoints, configlib, diffusion, evaluate, experiment, geometry, metrics, runtime, sharding
+from cf2loc_jax.data.pipeline import stage1_loader
+from cf2loc_jax.errors import ArgumentParser, InputError, cli
+from cf2loc_jax.stage1 import Stage1Model
+
+
+INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+
+
+@flax.struct.dataclass
+class TrainState:
+    step: jax.Array  # int32 scalar
+    params: Any
+    batch_stats: Any
+    opt_state: Any
+    key: jax.Array  # base PRNG key; step keys are fold_in(key, step)
+
+    def variables(self) -> dict:
+        return {"params": self.params, "batch_stats": self.batch_stats}
+
+
+# --------------------------------------------------------------------------- optimizer
+
+
+def lr_schedule(optim: ml_collections.ConfigDict, steps_per_epoch: int, epochs: int) -> optax.Schedule:
+    """Cosine from ``lr`` to ``min_lr`` over ``epochs`` (per epoch or per step), optional warmup."""
+    lr, min_lr = float(optim.lr), float(optim.min_lr)
+    total = max(1, epochs)
+    if lr == min_lr:
+        sched = optax.constant_schedule(lr)
+    elif optim.schedule == "cosine_per_epoch":
+        def sched(step):
+            epoch = jnp.minimum(step // max(1, steps_per_epoch), total)
+            return min_lr + (lr - min_lr) * 0.5 * (1.0 + jnp.cos(jnp.pi * epoch / total))
+    elif optim.schedule == "cosine_per_step":
+        sched = optax.cosine_decay_schedule(lr, max(1, total * steps_per_epoch), alpha=min_lr / lr)
+    else:
+        raise InputError(f"config.optim.schedule must be cosine_per_epoch or cosine_per_step, got {optim.schedule!r}")
+    if optim.warmup_steps > 0:
+        return optax.join_schedules([optax.linear_schedule(0.0, lr, optim.warmup_steps), sched], [optim.warmup_steps])
+    return sched
+
+
+def trainable_labels(params: Any, freeze_backbone: bool) -> Any:
+    """``'frozen'`` for the image backbone when it is frozen, ``'train'`` elsewhere."""
+
+    def label(path, _):
+        names = [getattr(p, "key", str(p)) for p in path]
+        frozen = freeze_backbone and "image_encoder" in names and "backbone" in names
+        return "frozen" if frozen else "train"
+
+    return jax.tree_util.tree_map_with_path(label, params)
+
+
+def make_optimizer(config: ml_collections.ConfigDict, params: Any, steps_per_epoch: int) -> optax.GradientTransformation:
+    o = config.optim
+    adamw = optax.flatten(optax.chain(
+        optax.clip_by_global_norm(o.grad_clip),
+        optax.adamw(lr_schedule(o, steps_per_epoch, config.train.epochs), b1=o.b1, b2=o.b2, eps=o.eps,
+                    weight_decay=o.weight_decay),
+    ))
+    freeze = bool(config.model.freeze_image_backbone)
+    return optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, trainable_labels(params, freeze))
+
+
+# --------------------------------------------------------------------------- model and state
+
+
+def init_variables(model: Stage1Model, config: ml_collections.ConfigDict, key: jax.Array) -> dict:
+    """Random initial ``{'params', 'batch_stats'}``, with DA-V2 backbone weights if configured."""
+    b = experiment.example_batch(config, 1)
+    state = jnp.zeros((1, 1, diffusion.STATE_DIM))
+    t = jnp.zeros((1, 1), jnp.int32)
+    args = (key, b["image"], b["floorplan"], state, t, b["wh"], b["resolution"])
+    # Initialisers run once: compile them without XLA's (slow, here useless) optimisation passes.
+    init = jax.jit(functools.partial(model.init, train=False)).lower(*args).compile(INIT_COMPILER_OPTIONS)
+    variables = init(*args)
+    variables = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+    if config.model.dav2_checkpoint:
+        from cf2loc_jax import torch_checkpoint, weights
+
+        path = config.model.dav2_checkpoint
+        state_dict = torch_checkpoint.flat_state_dict(torch_checkpoint.load(path), path)
+        backbone = weights.convert_dav2(state_dict, experiment.model_config(config).vit)
+        variables["params"] = weights.with_backbone(variables["params"], backbone)
+    return variables
+
+
+def create_state(model, config, key, steps_per_epoch) -> tuple[TrainState, optax.GradientTransformation]:
+    init_key, train_key = jax.random.split(key)
+    variables = init_variables(model, config, init_key)
+    tx = make_optimizer(config, variables["params"], steps_per_epoch)
+    state = TrainState(jnp.int32(0), variables["params"], variables["batch_stats"], tx.init(variables["params"]), train_key)
+    return state, tx
+
+
+# --------------------------------------------------------------------------- update
+
+
+def stage1_loss(model: Stage1Model, params, batch_stats, batch: dict, key: jax.Array,
+                d: ml_collections.ConfigDict, train: bool) -> tuple[jax.Array, tuple[dict, Any]]:
+    """The official objective on one batch: 8 noised copies per image, ε-MSE with θ weight."""
+    noise_key, dropout_key = jax.random.split(key)
+    schedule = diffusion.cosine_schedule(d.train_steps, d.cosine_s)
+    x0 = geometry.pose_to_state(batch["pose"], batch["wh"])
+    x_t, t, noise = diffusion.training_targets(noise_key, x0, d.train_particles, d.train_steps, schedule)
+    variables = {"params": params, "batch_stats": batch_stats}
+    args = (batch["image"], batch["floorplan"], x_t, t, batch["wh"], batch["resolution"])
+    if train:
+        eps, updates = model.apply(variables, *args, train=True, rngs={"dropout": dropout_key}, mutable=["batch_stats"])
+        new_stats = updates["batch_stats"]
+    else:
+        eps, new_stats = model.apply(variables, *args, train=False), batch_stats
+    terms = diffusion.diffusion_loss_terms(eps, noise)
+    loss = terms["xy_noise_loss"] + d.theta_loss_weight * terms["theta_noise_loss"]
+    return loss, ({"loss": loss, **terms}, new_stats)
+
+
+def train_step(state: TrainState, batch: dict, *, model: Stage1Model, tx: optax.GradientTransformation,
+               config: ml_collections.ConfigDict, lr_fn: Callable) -> tuple[TrainState, dict]:
+    """One optimizer step (pure): returns the new state and scalar metrics."""
+    key = jax.random.fold_in(state.key, state.step)
+    grad_fn = jax.value_and_grad(stage1_loss, argnums=1, has_aux=True)
+    (_, (logs, new_stats)), grads = grad_fn(model, state.params, state.batch_stats, batch, key, config.diffusion, True)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    logs = dict(logs, grad_norm=optax.tree.norm(grads), lr=lr_fn(state.step))
+    return state.replace(step=state.step + 1, params=params, batch_stats=new_stats, opt_state=opt_state), logs
+
+
+def jit_train_step(model, tx, config, lr_fn, mesh, state: TrainState):
+    repl, rows = sharding.replicated(mesh), sharding.batch_sharded(mesh)
+    state_sh = jax.tree.map(lambda _: repl, state)
+    return jax.jit(
+        functools.partial(train_step, model=model, tx=tx, config=config, lr_fn=lr_fn),
+        in_shardings=(state_sh, rows),
+        out_shardings=(state_sh, repl),
+        donate_argnums=0,
+    )
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def validate(model, variables, config, dataset, mesh, max_queries: int = 0) -> dict:
+    """Stage-1 recall (both conventions), errors and oracle recalls on a validation split."""
+    preds = evaluate.run_stage1(model, variables, config, dataset, mesh, config.train.val_batch_size,
+                                config.eval.seed, max_queries, progress=False)
+    xy, th = metrics.pose_errors(preds.pose, preds.true, preds.resolution)
+    return {**metrics.summary(xy, th), **metrics.oracle_recalls(preds.particles, preds.true, preds.resolution)}
+
+
+# --------------------------------------------------------------------------- loop
+
+
+class MetricsWriter:
+    """Appends one JSON object per line to ``DIR/metrics.jsonl``."""
+
+    def __init__(self, run_dir: str):
+        self.path = os.path.join(run_dir, "metrics.jsonl")
+
+    def write(self, record: dict) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record, sort_keys=True) + "\n")
+
+
+def _scalars(tree: dict) -> dict:
+    return {k: float(v) for k, v in jax.device_get(tree).items()}
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress: bool = True) -> dict:
+    """Train stage 1 in ``workdir`` (resuming from its latest checkpoint); returns the last
+    validation metrics (and ``best``)."""
+    if config.stage != 1:
+        raise InputError(f"config.stage is {config.stage}; this trainer trains stage 1")
+    os.makedirs(workdir, exist_ok=True)
+    saved = os.path.join(workdir, checkpoints.CONFIG_FILE)
+    if os.path.exists(saved):
+        old = checkpoints.read_config(workdir)
+        if configlib.plain(old.model) != configlib.plain(config.model):
+            raise InputError("workdir holds a run with a different model config; use a new --workdir", workdir)
+    checkpoints.write_config(workdir, config)
+
+    mesh = sharding.make_mesh(config.train.num_devices or None)
+    data_cfg = experiment.data_config(config)
+    sharding.check_batch_size(data_cfg.batch_size, mesh)
+
+    train_ds = experiment.open_split(config, config.dataset.train_split, progress)
+    val_ds = experiment.open_split(config, config.dataset.val_split, progress)
+    loader = stage1_loader(train_ds, data_cfg, training=True)
+    steps_per_epoch = loader.steps_per_epoch
+    if steps_per_epoch == 0:
+        raise InputError(f"train split has {len(train_ds)} frames, fewer than one batch of {data_cfg.batch_size}")
+    total_steps = config.train.epochs * steps_per_epoch
+    if config.train.max_steps:
+        total_steps = min(total_steps, config.train.max_steps)
+    eval_every = config.train.eval_every_steps or steps_per_epoch
+
+    model = experiment.build_model(config)
+    state, tx = create_state(model, config, jax.random.PRNGKey(config.seed), steps_per_epoch)
+    lr_fn = lr_schedule(config.optim, steps_per_epoch, config.train.epochs)
+    ckpt = checkpoints.RunCheckpoints(workdir, keep_latest=config.train.keep_checkpoints)
+    restored = ckpt.restore_latest({"params": state.params, "batch_stats": state.batch_stats},
+                                   {"step": state.step, "opt_state": state.opt_state, "key": state.key})
+    best_meta = ckpt.best_meta()
+    best = best_meta["value"] if best_meta else -math.inf
+    if restored is not None:
+        step, model_vars, train_vars, data_state, _ = restored
+        state = TrainState(train_vars["step"], model_vars["params"], model_vars["batch_stats"],
+                           train_vars["opt_state"], train_vars["key"])
+        loader.set_state(data_state)
+    state = sharding.put_replicated(state, mesh)
+    step_fn = jit_train_step(model, tx, config, lr_fn, mesh, state)
+    writer = MetricsWriter(workdir)
+
+    def save_latest():
+        ckpt.save_latest(int(state.step), {"params": state.params, "batch_stats": state.batch_stats},
+                         {"step": state.step, "opt_state": state.opt_state, "key": state.key},
+                         loader.get_state(), {"epoch": loader.epoch, "step": int(state.step)})
+
+    step = int(state.step)
+    last_val: dict = {}
+    bar = tqdm(total=total_steps, initial=step, desc="train", unit="step", dynamic_ncols=True, disable=not progress)
+    t0, t_steps = time.perf_counter(), 0
+    try:
+        while step < total_steps:
+            batch = next(loader)
+            state, logs = step_fn(state, sharding.put_batch(batch, mesh))
+            step += 1
+            t_steps += 1
+            bar.update(1)
+            if step % config.train.log_every_steps == 0 or step == total_steps:
+                rec = _scalars(logs)
+                rec.update(step=step, epoch=step / steps_per_epoch, split="train",
+                           steps_per_sec=t_steps / (time.perf_counter() - t0))
+                t0, t_steps = time.perf_counter(), 0
+                if not np.isfinite(rec["loss"]):
+                    raise FloatingPointError(f"non-finite training loss at step {step}: {rec['loss']}")
+                writer.write(rec)
+                bar.set_postfix(loss=f"{rec['loss']:.4f}", lr=f"{rec['lr']:.2e}")
+            if step % eval_every == 0 or step == total_steps:
+                last_val = validate(model, state.variables(), config, val_ds, mesh, config.train.val_max_queries)
+                writer.write({"step": step, "epoch": step / steps_per_epoch, "split": "val", **last_val})
+                value = last_val.get(config.train.best_metric, -math.inf)
+                bar.write(f"[val] step {step}: " + ", ".join(
+                    f"{k}={last_val[k]:.3g}" for k in ("recall_le_1m", "recall_le_0.5m", "median_xy_m") if k in last_val))
+                if value > best:
+                    best = value
+                    ckpt.save_best(step, {"params": state.params, "batch_stats": state.batch_stats},
+                                   {"metric": config.train.best_metric, "value": value, "step": step, "val": last_val})
+                save_latest()
+            elif step % config.train.checkpoint_every_steps == 0:
+                save_latest()
+    finally:
+        bar.close()
+        loader.close()
+        ckpt.wait()
+        ckpt.close()
+    return {**last_val, "best": best, "step": step}
+
+
+@cli
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    p = ArgumentParser(prog="cf2loc_jax.train", description="Train CF2Loc stage 1.")
+    p.add_argument("--config", required=True, help="experiment file, e.g. configs/synthetic.py")
+    p.add_argument("--workdir", required=True, help="run directory (resumes if it holds a checkpoint)")
+    p.add_argument("--no-progress", action="store_true")
+    args, rest = p.parse_known_args(argv)
+    bad = [a for a in rest if not a.startswith("--config.")]
+    if bad:
+        p.error(f"unrecognized arguments: {' '.join(bad)}")
+    config = configlib.load(args.config, rest)
+    runtime.enable_compilation_cache()
+    result = train_and_evaluate(config, args.workdir, progress=not args.no_progress)
+    print(json.dumps(result, indent=2, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()

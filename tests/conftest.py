@@ -1,0 +1,71 @@
+"""Shared fixtures: a tiny synthetic dataset and a tiny stage-1 config over it."""
+
+from __future__ import annotations
+
+import pytest
+
+from cf2loc_jax import configlib, experiment
+
+
+def tiny_config(root: str, **overrides):
+    """A stage-1 config small enough to compile and train in seconds on a CPU."""
+    c = experiment.stage1_base()
+    c.dataset.root = str(root)
+    c.data.image_size = (32, 48)
+    c.data.floorplan_size = (32, 32)
+    c.data.batch_size = 4
+    c.data.num_workers = 0
+    c.model.image_backbone = "cnn"
+    c.model.freeze_image_backbone = False
+    c.model.cnn_channels = (8, 16)
+    c.model.feature_dim = 32
+    c.model.num_heads = 2
+    c.model.map_feature_dim = 16
+    c.model.image_token_grid = (2, 6)
+    c.model.dropout = 0.0
+    c.optim.lr = 1e-3  # constant (lr == min_lr): one compiled train step serves every test
+    c.optim.min_lr = 1e-3
+    c.diffusion.sample_particles = 16
+    c.diffusion.sample_steps = 4
+    c.train.epochs = 100  # tests bound runs with train.max_steps
+    c.train.log_every_steps = 1
+    c.train.val_batch_size = 4
+    c.train.checkpoint_every_steps = 2
+    c.eval.batch_size = 4
+    return configlib.apply_overrides(c, [f"{k}={v}" for k, v in overrides.items()])
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """Four small houses (2 train, 1 val, 1 test) with 6 views each, in the S3D layout."""
+    from cf2loc_jax.synthetic.houses import PRESETS
+    from cf2loc_jax.synthetic.render import Camera
+    from cf2loc_jax.synthetic.writer import DatasetSpec, write_dataset
+
+    root = tmp_path_factory.mktemp("tiny_synthetic") / "data"
+    spec = DatasetSpec(scenes=4, views_per_scene=6, seed=3, camera=Camera(32, 48), house=PRESETS["small"],
+                       val_fraction=0.25, test_fraction=0.25)
+    write_dataset(root, spec, progress=False)
+    return root
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compilation_cache(tmp_path_factory):
+    """Share compiled XLA programs between tests (the train step is compiled by several)."""
+    from cf2loc_jax import runtime
+
+    # One folder for all xdist workers of this run (basetemp's parent is shared by them).
+    root = tmp_path_factory.getbasetemp()
+    shared = root.parent if root.name.startswith("popen-gw") else root
+    runtime.enable_compilation_cache(str(shared / "xla_cache"))
+
+
+@pytest.fixture(scope="session")
+def trained_run(tiny_dataset, tmp_path_factory):
+    """A tiny stage-1 run directory: 6 steps, validation at 3 and 6, checkpoints."""
+    from cf2loc_jax import train
+
+    run = tmp_path_factory.mktemp("run") / "tiny"
+    c = tiny_config(tiny_dataset, **{"train.max_steps": 6, "train.eval_every_steps": 3})
+    result = train.train_and_evaluate(c, str(run), progress=False)
+    return run, c, result

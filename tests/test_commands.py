@@ -1,0 +1,103 @@
+"""The command-line tools end to end on a tiny run: evaluate, localize, and their bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+
+from cf2loc_jax import checkpoints, configlib, evaluate, localize, train
+
+
+def _main_exit(main, argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    return e.value.code, err
+
+
+def test_evaluate_writes_predictions_and_tables(trained_run, tiny_dataset, tmp_path, capsys):
+    run, _, _ = trained_run
+    evaluate.main(["--checkpoint", str(run), "--split", "test", "--out", str(tmp_path / "ev"), "--no-progress"])
+    printed = capsys.readouterr().out
+    assert "<= 1m" in printed and "< 1m" in printed and "Chance level" in printed
+    test_scenes = yaml.safe_load((tiny_dataset / "split.yaml").read_text())["test"]
+    n = sum(len(list((tiny_dataset / s / "imgs").iterdir())) for s in test_scenes)
+    lines = [json.loads(l) for l in (tmp_path / "ev" / "predictions.jsonl").read_text().splitlines()]
+    assert len(lines) == n
+    rec = lines[0]
+    assert rec["scene"] == test_scenes[0] and rec["frame"] == 0
+    res = rec["resolution"]
+    assert rec["pred_m"][0] == pytest.approx(rec["pred_px"][0] * res)
+    err = math.hypot(rec["pred_px"][0] - rec["true_px"][0], rec["pred_px"][1] - rec["true_px"][1]) * res
+    assert rec["xy_error_m"] == pytest.approx(err, rel=1e-5)
+    summary = json.loads((tmp_path / "ev" / "summary.json").read_text())
+    s1 = summary["stage1"]
+    assert s1["count"] == n and 0.0 <= s1["recall_le_1m"] <= 100.0
+    assert s1["recall_lt_1m"] <= s1["recall_le_1m"] and s1["best_of_64_le_1m"] >= s1["recall_le_1m"]
+    assert 0.0 < summary["chance"]["recall_le_1m"] < 50.0
+    assert (tmp_path / "ev" / "results.md").read_text().startswith("# ")
+
+
+def test_localize_prints_pose_and_writes_picture(trained_run, tiny_dataset, tmp_path, capsys):
+    run, _, _ = trained_run
+    scene = yaml.safe_load((tiny_dataset / "split.yaml").read_text())["test"][0]
+    out = tmp_path / "pic.png"
+    localize.main([str(tiny_dataset / scene / "imgs" / "000.png"), str(tiny_dataset / scene / "map.png"),
+                   "--checkpoint", str(run), "--resolution", "0.02", "--out", str(out)])
+    result = json.loads(capsys.readouterr().out)
+    p = result["pose"]
+    assert p["x_m"] == pytest.approx(p["x_px"] * 0.02) and 0 <= p["theta_deg"] < 360
+    assert len(result["particles_px"]) == 16 and result["hypotheses"][0]["valid"]
+    assert out.stat().st_size > 1000
+    # The same photo on the scene's vector floorplan (scene.json) gives a pose too.
+    localize.main([str(tiny_dataset / scene / "imgs" / "000.png"), str(tiny_dataset / scene / "scene.json"),
+                   "--checkpoint", str(run), "--out", str(tmp_path / "pic2.png")])
+    assert "pose" in json.loads(capsys.readouterr().out)
+
+
+def test_bad_input_is_one_line_and_exit_2(trained_run, tiny_dataset, tmp_path, capsys):
+    run, _, _ = trained_run
+    scene = yaml.safe_load((tiny_dataset / "split.yaml").read_text())["test"][0]
+    img, fmap = str(tiny_dataset / scene / "imgs" / "000.png"), str(tiny_dataset / scene / "map.png")
+    (tmp_path / "broken.png").write_bytes(b"\x89PNG not really")
+    blank = tmp_path / "blank.png"
+    shutil.copy(fmap, blank)
+    import cv2
+
+    cv2.imwrite(str(blank), np.full((50, 60), 255, np.uint8))
+    cases = [
+        (localize.main, [str(tmp_path / "broken.png"), fmap, "--checkpoint", str(run), "--resolution", "0.02"], "broken.png"),
+        (localize.main, [img, fmap, "--checkpoint", str(run)], "--resolution"),
+        (localize.main, [img, str(blank), "--checkpoint", str(run), "--resolution", "0.02"], "no walls"),
+        (localize.main, [img, fmap, "--checkpoint", str(tmp_path), "--resolution", "0.02"], "config.json"),
+        (localize.main, [img, fmap, "--checkpoint", str(run), "--resolution", "0.02",
+                         "--config.model.feature_dim=64"], "fixed by the checkpoint"),
+        (evaluate.main, ["--checkpoint", str(run), "--split", "nope"], "nope"),
+        (evaluate.main, ["--checkpoint", str(run), "--config.modes.methd=x"], "did you mean config.modes.method"),
+        (train.main, ["--config", str(tmp_path / "none.py"), "--workdir", str(tmp_path / "w")], "not found"),
+        (train.main, ["--config", "configs/synthetic.py", "--workdir", str(tmp_path / "w"), "--lr=3"], "unrecognized"),
+    ]
+    for main, argv, needle in cases:
+        code, err = _main_exit(main, argv, capsys)
+        assert code == 2 and len(err) == 1 and err[0].startswith("error: ") and needle in err[0], (argv, err)
+
+
+def test_wrong_stage_and_mismatched_checkpoint_are_refused(trained_run, tmp_path, capsys):
+    run, _, _ = trained_run
+    other = tmp_path / "other"
+    shutil.copytree(run, other)
+    c = checkpoints.read_config(str(other))
+    c.stage = 2
+    checkpoints.write_config(str(other), c)
+    code, err = _main_exit(evaluate.main, ["--checkpoint", str(other)], capsys)
+    assert code == 2 and "stage-2" in err[0]
+    c.stage = 1
+    c.model.feature_dim = 48
+    checkpoints.write_config(str(other), configlib.apply_overrides(c, []))
+    code, err = _main_exit(evaluate.main, ["--checkpoint", str(other)], capsys)
+    assert code == 2 and "does not match its model config" in err[0]
