@@ -453,7 +453,13 @@ def write_run_dir(out: str, config: ml_collections.ConfigDict, variables: dict, 
         if os.path.isdir(out):
             old = _fresh_dir(out + ".old-")
             os.rename(out, os.path.join(old, "run"))
-        os.rename(tmp, out)
+        try:
+            os.rename(tmp, out)
+        except OSError:
+            if old:  # put the previous run back
+                os.rename(os.path.join(old, "run"), out)
+                os.rmdir(old)
+            raise
         if old:
             shutil.rmtree(old)
     except BaseException:
