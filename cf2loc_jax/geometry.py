@@ -211,6 +211,20 @@ def rot90_pose(pose: Array, wh: Array, k: int) -> Array:
     return make_pose(nx, ny, wrap_angle(nt))
 
 
+def flip_rows_pose(pose: Array, height: Array) -> Array:
+    """The pose on the map flipped upside down (``image[::-1]``, ``height`` rows).
+
+    The datasets' maps (S3D/F3Loc, ZInD, our synthetic world) are stored so that an image's left
+    edge looks along ``theta + fov/2`` in the pixel frame: shown as a picture (row 0 on top) such
+    a map is the mirror image of the floor seen from above. A plan drawn as seen from above is
+    turned into that frame by flipping its rows; this maps poses between the two frames (it is
+    its own inverse). Continuous coordinates: row ``y`` becomes ``height - y``, heading ``-theta``.
+    """
+    xp = _xp(pose, height)
+    x, y, t = _split(pose)
+    return make_pose(x, xp.asarray(height, dtype=pose.dtype) - y, wrap_angle(-t))
+
+
 def rot90_map(image: Array, k: int) -> Array:
     """Rotate a map ``[H, W, ...]`` counter-clockwise by ``k * 90`` deg (``np.rot90`` semantics)."""
     xp = _xp(image)

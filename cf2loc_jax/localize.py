@@ -4,6 +4,11 @@ FLOORPLAN is a PNG/JPEG raster (S3D-style gray map or a SemRayLoc-colour semanti
 ``--resolution`` in m/px) or a floorplan JSON (docs/floorplan_schema.md; its resolution is in
 the file). Prints the pose (pixels, metres, degrees) and the stage-1 hypotheses as JSON and
 writes a PNG of the floorplan with the particles, the picked modes and the pose arrow.
+
+``--map-frame``: ``dataset`` (default) for maps stored like the benchmarks' (S3D/F3Loc, ZInD, our
+synthetic world: shown as a picture they are mirror images of the floor seen from above);
+``top-down`` for a plan drawn as seen from above (an architect's drawing, a screenshot): it is
+flipped upside down for the model and every pose is reported back in the plan's own pixels.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from cf2loc_jax import experiment, floorplan, runtime, viz
+from cf2loc_jax import experiment, floorplan, geometry, runtime, viz
 from cf2loc_jax.data.layouts import gray_of, read_map_file, read_rgb
 from cf2loc_jax.data.transforms import floorplan_input, prepare_image
 from cf2loc_jax.errors import ArgumentParser, InputError, cli
@@ -53,12 +58,23 @@ def load_floorplan(path: str, resolution: float | None, representation: str) -> 
     return gray, gray, res
 
 
+MAP_FRAMES = ("dataset", "top-down")
+
+
 def localize(image_path: str, floorplan_path: str, run_dir: str, resolution: float | None = None,
-             seed: int = 0, overrides: tuple[str, ...] = ()) -> dict[str, Any]:
-    """Stage-1 localization of one photo; returns the JSON-able result (and draws nothing)."""
+             seed: int = 0, overrides: tuple[str, ...] = (), map_frame: str = "dataset") -> dict[str, Any]:
+    """Stage-1 localization of one photo; returns the JSON-able result (and draws nothing).
+
+    Poses are in the floorplan's own pixel frame (see ``--map-frame``), heading
+    ``(cos theta, sin theta)`` in (column, row)."""
+    if map_frame not in MAP_FRAMES:
+        raise InputError(f"--map-frame must be one of {', '.join(MAP_FRAMES)}, got {map_frame!r}")
     config, model, variables, meta = load_stage1(run_dir, overrides)
     data_cfg = experiment.data_config(config)
     src, background, res = load_floorplan(floorplan_path, resolution, data_cfg.floorplan_representation)
+    flip = map_frame == "top-down"
+    if flip:
+        src = np.ascontiguousarray(src[::-1])
     photo = read_rgb(image_path)
     h, w = src.shape[:2]
     batch = {
@@ -71,6 +87,9 @@ def localize(image_path: str, floorplan_path: str, run_dir: str, resolution: flo
     fn = jax.jit(functools.partial(stage1_localize, model, sampler=sampler))
     out = jax.device_get(fn(variables, batch["image"], batch["floorplan"], batch["wh"], batch["resolution"],
                             query_keys(seed, np.zeros(1, np.int64))))
+    if flip:  # back to the plan's own frame
+        out = out._replace(**{k: geometry.flip_rows_pose(getattr(out, k), np.float32(h))
+                              for k in ("particles", "modes", "pose")})
     pose = out.pose[0]
     modes = [
         {"pose_px": [float(v) for v in m], "pose_m": [float(m[0]) * res, float(m[1]) * res],
@@ -97,6 +116,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--resolution", type=float, help="metres per floorplan pixel (rasters)")
     p.add_argument("--out", help="picture to write (default: IMAGE stem + _localized.png next to it)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--map-frame", choices=MAP_FRAMES, default="dataset",
+                   help="dataset: stored like the benchmarks' maps; top-down: a plan drawn as seen from above")
     p.add_argument("--true-pose", type=float, nargs=3, metavar=("X_PX", "Y_PX", "THETA"),
                    help="draw a known pose too (green)")
     args, rest = p.parse_known_args(argv)
@@ -104,7 +125,8 @@ def main(argv: list[str] | None = None) -> None:
     bad = [a for a in rest if not a.startswith("--config.")]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)}")
-    result = localize(args.image, args.floorplan, args.checkpoint, args.resolution, args.seed, tuple(rest))
+    result = localize(args.image, args.floorplan, args.checkpoint, args.resolution, args.seed, tuple(rest),
+                      args.map_frame)
     background, photo, particles, modes, pose = result.pop("_picture")
     out = args.out or os.path.splitext(args.image)[0] + "_localized.png"
     picture = viz.draw_localization(background, result["resolution"], particles=particles, modes=modes, pose=pose,

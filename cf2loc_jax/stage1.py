@@ -51,6 +51,7 @@ class Stage1Config:
     image_layers: int = 1  # diffusion_image_layers
     map_input_mode: str = "gray"  # diffusion_map_input_mode: gray | semantic_onehot
     map_feature_dim: int = 64  # diffusion_map_feature_dim
+    map_resnet_widths: tuple[int, int] = (64, 128)  # ResNet-18's; narrower only in CPU configs (ours)
     map_context_blocks: int = 2  # diffusion_map_context_blocks
     denoiser_layers: int = 2  # diffusion_denoiser_layers
     pose_fourier_bands: int = 4  # diffusion_pose_fourier_bands
@@ -160,6 +161,7 @@ class Stage1Model(nn.Module):
         self.map_encoder = MapEncoder(
             feature_dim=c.feature_dim,
             map_feature_dim=c.map_feature_dim,
+            resnet_widths=c.map_resnet_widths,
             input_mode=c.map_input_mode,
             context_blocks=c.map_context_blocks,
             num_heads=c.num_heads,

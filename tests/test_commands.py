@@ -101,3 +101,20 @@ def test_wrong_stage_and_mismatched_checkpoint_are_refused(trained_run, tmp_path
     checkpoints.write_config(str(other), configlib.apply_overrides(c, []))
     code, err = _main_exit(evaluate.main, ["--checkpoint", str(other)], capsys)
     assert code == 2 and "does not match its model config" in err[0]
+
+
+def test_top_down_plans_are_flipped_for_the_model_and_back(trained_run, tiny_dataset, tmp_path):
+    import cv2
+
+    from cf2loc_jax import geometry
+
+    run, _, _ = trained_run
+    scene = yaml.safe_load((tiny_dataset / "split.yaml").read_text())["test"][0]
+    img, fmap = str(tiny_dataset / scene / "imgs" / "001.png"), tiny_dataset / scene / "map.png"
+    m = cv2.imread(str(fmap), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(tmp_path / "top_down.png"), m[::-1])  # how the floor looks from above
+    a = localize.localize(img, str(fmap), str(run), 0.02, seed=5)
+    b = localize.localize(img, str(tmp_path / "top_down.png"), str(run), 0.02, seed=5, map_frame="top-down")
+    pa = np.array([a["pose"]["x_px"], a["pose"]["y_px"], a["pose"]["theta_rad"]])
+    pb = np.array([b["pose"]["x_px"], b["pose"]["y_px"], b["pose"]["theta_rad"]])
+    np.testing.assert_allclose(geometry.flip_rows_pose(pb, m.shape[0]), pa, atol=1e-3)

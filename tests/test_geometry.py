@@ -172,3 +172,20 @@ def test_rot90_matches_official_formulas():
     np.testing.assert_allclose(G.rot90_pose(p, wh, 1), [[20.0, w - 1 - 10.0, 0.3 - math.pi / 2 + 2 * math.pi]])
     np.testing.assert_allclose(G.rot90_pose(p, wh, 2), [[w - 1 - 10.0, h - 1 - 20.0, 0.3 + math.pi]])
     np.testing.assert_allclose(G.rot90_pose(p, wh, 3), [[h - 1 - 20.0, 10.0, 0.3 + math.pi / 2]])
+
+
+def test_flip_rows_is_an_involution_and_mirrors_the_view():
+    m = _room_map()
+    h = m.shape[0]
+    flipped = m[::-1]
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        p = np.array([rng.uniform(2, 88), rng.uniform(2, 58), rng.uniform(0, 2 * math.pi)])
+        q = G.flip_rows_pose(p, h)
+        assert_pose_close(G.flip_rows_pose(q, h), p, atol=1e-9)
+        # The ray the pose casts at +a in one frame is the one at -a in the other: the flip
+        # mirrors left and right, so depth40 read left-to-right reverses.
+        a = rng.uniform(-0.7, 0.7)
+        r1 = rays.cast_rays(m != 255, p[None, :2], np.array([p[2] + a]), 500.0)
+        r2 = rays.cast_rays(flipped != 255, q[None, :2], np.array([q[2] - a]), 500.0)
+        np.testing.assert_allclose(r2, r1, atol=1e-6)

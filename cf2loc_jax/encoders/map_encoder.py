@@ -89,12 +89,20 @@ class ContextBlock(nn.Module):
         return gelu(x + GroupNorm(groups, name="norm2")(h))
 
 
+OFFICIAL_RESNET_WIDTHS = (64, 128)  # ResNet-18 stem/layer1, layer2
+
+
 class ResNetFloorplanEncoder(nn.Module):
-    """``[B, H, W, C]`` floorplan -> ``[B, H/8, W/8, feature_dim]``."""
+    """``[B, H, W, C]`` floorplan -> ``[B, H/8, W/8, feature_dim]``.
+
+    ``widths`` are the stem/layer1 and layer2 channels: ResNet-18's (64, 128) officially; CPU
+    configs may narrow them (a deviation: such weights do not load into the official model).
+    """
 
     feature_dim: int = 64
     input_mode: str = "gray"
     context_blocks: int = 2
+    widths: tuple[int, int] = OFFICIAL_RESNET_WIDTHS
 
     @nn.compact
     def __call__(self, floorplan: jax.Array, train: bool = False) -> jax.Array:
@@ -108,10 +116,11 @@ class ResNetFloorplanEncoder(nn.Module):
             x = jnp.mean(x, axis=-1, keepdims=True)
         chex.assert_axis_dimension(x, -1, MAP_INPUT_CHANNELS[self.input_mode])
         # conv1 is rebuilt by the official code for 1/5 input channels: PyTorch's default init.
-        x = Conv2d(64, 7, 2, 3, use_bias=False, name="conv1")(x)
+        stem, wide = self.widths
+        x = Conv2d(stem, 7, 2, 3, use_bias=False, name="conv1")(x)
         x = nn.relu(BatchNorm2d(name="bn1")(x, train))
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
-        for name, features, stride in (("layer1", 64, 1), ("layer2", 128, 2)):
+        for name, features, stride in (("layer1", stem, 1), ("layer2", wide, 2)):
             x = BasicBlock(features, stride, name=f"{name}_0")(x, train)
             x = BasicBlock(features, 1, name=f"{name}_1")(x, train)
         x = Conv2d(self.feature_dim, 1, use_bias=False, name="proj")(x)
@@ -128,6 +137,7 @@ class MapEncoder(nn.Module):
     map_feature_dim: int = 64
     input_mode: str = "gray"
     context_blocks: int = 2
+    resnet_widths: tuple[int, int] = OFFICIAL_RESNET_WIDTHS
     num_heads: int = 4
     dropout: float = 0.1
     coordinate_convention: str = LEGACY_CONVENTION
@@ -141,7 +151,7 @@ class MapEncoder(nn.Module):
         chex.assert_rank(image_tokens, 3)
         chex.assert_axis_dimension(image_tokens, 0, b)
         features = ResNetFloorplanEncoder(
-            self.map_feature_dim, self.input_mode, self.context_blocks, name="floorplan"
+            self.map_feature_dim, self.input_mode, self.context_blocks, self.resnet_widths, name="floorplan"
         )(floorplan, train)
         rows, cols = features.shape[1:3]
         tokens = Linear(d, use_bias=False, name="projection")(features.reshape(b, rows * cols, -1))
