@@ -50,18 +50,21 @@ def localize_fn(model, sampler: SamplerConfig, mesh):
 
 
 def run_stage1(model, variables, config: ml_collections.ConfigDict, dataset: FrameDataset, mesh,
-               batch_size: int, seed: int, max_queries: int = 0, progress: bool = True) -> Predictions:
-    """Localize every frame of ``dataset`` (or the first ``max_queries``) with one jitted function."""
+               batch_size: int, seed: int, max_queries: int = 0, progress: bool = True,
+               frames: np.ndarray | None = None) -> Predictions:
+    """Localize every frame of ``dataset`` (or of ``frames``; at most the first ``max_queries``)
+    with one jitted function."""
     n_dev = mesh.shape[sharding.DATA_AXIS]
     batch_size = int(math.ceil(batch_size / n_dev) * n_dev)
     data_cfg = dataclasses.replace(experiment.data_config(config), batch_size=batch_size)
     fn = localize_fn(model, SamplerConfig.from_config(config), mesh)
     variables = sharding.put_replicated(variables, mesh)
     out: dict[str, list] = {f.name: [] for f in dataclasses.fields(Predictions)}
-    total = len(dataset) if not max_queries else min(max_queries, len(dataset))
+    n_frames = len(dataset) if frames is None else len(frames)
+    total = n_frames if not max_queries else min(max_queries, n_frames)
     bar = tqdm(total=total, desc=f"localize {dataset.split}", unit="query", dynamic_ncols=True, disable=not progress)
     done = 0
-    with stage1_loader(dataset, data_cfg, training=False) as loader:
+    with stage1_loader(dataset, data_cfg, training=False, frames=frames) as loader:
         for batch in loader:
             if done >= total:
                 break

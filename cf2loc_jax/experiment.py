@@ -91,6 +91,7 @@ def stage1_base() -> ml_collections.ConfigDict:
     c.train.keep_checkpoints = 2
     c.train.val_batch_size = 4
     c.train.val_max_queries = 0  # 0 = the whole validation split
+    c.train.depth_loss_weight = 1.0  # auxiliary depth40 L1, only with model.depth_head (ours)
     c.train.best_metric = "recall_le_1m"  # official model selection: val 1 m recall (<=)
 
     c.eval = ml_collections.ConfigDict()
@@ -166,3 +167,20 @@ def example_batch(config: ml_collections.ConfigDict, batch_size: int, num_rays: 
 
     spec = batch_spec(data_config(config), 1, num_rays)
     return {k: np.zeros((batch_size, *shape), dtype) for k, (shape, dtype) in spec.items()}
+
+
+def validation_frames(config: ml_collections.ConfigDict, dataset) -> "np.ndarray | None":
+    """The official fixed validation subset: ``val_subset_fraction`` of the frames (at least one),
+    drawn once with ``val_subset_seed`` and sorted; None for the whole split. (The official code
+    draws with ``torch.randperm``; ours draws the same number with NumPy, so the frames differ.)"""
+    import numpy as np
+
+    fraction = float(config.dataset.val_subset_fraction)
+    if not 0.0 < fraction <= 1.0:
+        raise InputError(f"config.dataset.val_subset_fraction must lie in (0, 1], got {fraction}")
+    if fraction == 1.0:
+        return None
+    n = len(dataset)
+    size = max(1, int(round(n * fraction)))
+    rng = np.random.default_rng(int(config.dataset.val_subset_seed))
+    return np.sort(rng.permutation(n)[:size])

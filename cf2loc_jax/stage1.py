@@ -26,7 +26,9 @@ import jax
 import jax.numpy as jnp
 
 from cf2loc_jax.denoiser import MapKV, PoseDenoiser, RelativePose
+from cf2loc_jax.encoders import interpolate
 from cf2loc_jax.encoders.image_encoder import BACKBONES, ImageEncoder
+from cf2loc_jax.encoders.layers import Linear
 from cf2loc_jax.encoders.map_encoder import (
     CONVENTIONS,
     LEGACY_CONVENTION,
@@ -52,6 +54,11 @@ class Stage1Config:
     map_input_mode: str = "gray"  # diffusion_map_input_mode: gray | semantic_onehot
     map_feature_dim: int = 64  # diffusion_map_feature_dim
     map_resnet_widths: tuple[int, int] = (64, 128)  # ResNet-18's; narrower only in CPU configs (ours)
+    # Ours, off officially: a linear head that reads depth40 off the image tokens (trained with
+    # an auxiliary L1 loss). It stands in for DA-V2's depth pretraining when the image backbone
+    # is trained from scratch (CPU configs); the official checkpoints have no such head.
+    depth_head: bool = False
+    depth_columns: int = 40
     map_context_blocks: int = 2  # diffusion_map_context_blocks
     denoiser_layers: int = 2  # diffusion_denoiser_layers
     pose_fourier_bands: int = 4  # diffusion_pose_fourier_bands
@@ -179,6 +186,20 @@ class Stage1Model(nn.Module):
             ),
         )
 
+        if c.depth_head:
+            self.depth_proj = Linear(1, name="depth_head")
+
+    def predict_depth(self, image_tokens: jax.Array) -> jax.Array:
+        """``depth_columns`` depths ``[B, D]`` in metres (image left to right) from the image
+        tokens: mean over token rows, linear resampling of the token columns to ``D``, a linear
+        map, softplus. Only with ``config.depth_head``."""
+        b = image_tokens.shape[0]
+        rows, cols = self.config.image_token_grid
+        per_column = jnp.mean(image_tokens.reshape(b, rows, cols, -1), axis=1)  # [B, cols, d]
+        resample = jnp.asarray(interpolate.bilinear_matrix(cols, self.config.depth_columns))  # [D, cols]
+        per_column = jnp.einsum("kc,bcd->bkd", resample, per_column)
+        return jax.nn.softplus(self.depth_proj(per_column)[..., 0])
+
     def backbone_features(self, image: jax.Array) -> jax.Array:
         """The image backbone's feature grid ``[B, h, w, C]`` (for tests and benchmarks)."""
         return self.image_encoder.backbone_features(image)
@@ -220,5 +241,9 @@ class Stage1Model(nn.Module):
         )
 
     def __call__(self, image, floorplan, state, t, wh, map_res, train: bool = False) -> jax.Array:
-        ctx = self.context(self.encode(image, floorplan, train), wh, map_res)
-        return self.denoise(state, t, ctx, train)
+        """eps for ``state`` (the training forward pass); with ``depth_head`` the depth40 estimate
+        is sown into the ``intermediates`` collection as ``depth``."""
+        encoding = self.encode(image, floorplan, train)
+        if self.config.depth_head:
+            self.sow("intermediates", "depth", self.predict_depth(encoding.image_tokens))
+        return self.denoise(state, t, self.context(encoding, wh, map_res), train)

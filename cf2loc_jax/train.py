@@ -52,8 +52,11 @@ class TrainState:
 # --------------------------------------------------------------------------- optimizer
 
 
-def lr_schedule(optim: ml_collections.ConfigDict, steps_per_epoch: int, epochs: int) -> optax.Schedule:
-    """Cosine from ``lr`` to ``min_lr`` over ``epochs`` (per epoch or per step), optional warmup."""
+def lr_schedule(optim: ml_collections.ConfigDict, steps_per_epoch: int, epochs: int,
+                max_steps: int = 0) -> optax.Schedule:
+    """Cosine from ``lr`` to ``min_lr`` over ``epochs`` (per epoch, as the official
+    ``CosineAnnealingLR``, or per step over the run's steps, ``max_steps`` if it stops earlier),
+    optional linear warmup."""
     lr, min_lr = float(optim.lr), float(optim.min_lr)
     total = max(1, epochs)
     if lr == min_lr:
@@ -63,7 +66,8 @@ def lr_schedule(optim: ml_collections.ConfigDict, steps_per_epoch: int, epochs: 
             epoch = jnp.minimum(step // max(1, steps_per_epoch), total)
             return min_lr + (lr - min_lr) * 0.5 * (1.0 + jnp.cos(jnp.pi * epoch / total))
     elif optim.schedule == "cosine_per_step":
-        sched = optax.cosine_decay_schedule(lr, max(1, total * steps_per_epoch), alpha=min_lr / lr)
+        steps = total * steps_per_epoch if not max_steps else min(max_steps, total * steps_per_epoch)
+        sched = optax.cosine_decay_schedule(lr, max(1, steps - optim.warmup_steps), alpha=min_lr / lr)
     else:
         raise InputError(f"config.optim.schedule must be cosine_per_epoch or cosine_per_step, got {optim.schedule!r}")
     if optim.warmup_steps > 0:
@@ -86,8 +90,8 @@ def make_optimizer(config: ml_collections.ConfigDict, params: Any, steps_per_epo
     o = config.optim
     adamw = optax.flatten(optax.chain(
         optax.clip_by_global_norm(o.grad_clip),
-        optax.adamw(lr_schedule(o, steps_per_epoch, config.train.epochs), b1=o.b1, b2=o.b2, eps=o.eps,
-                    weight_decay=o.weight_decay),
+        optax.adamw(lr_schedule(o, steps_per_epoch, config.train.epochs, config.train.max_steps),
+                    b1=o.b1, b2=o.b2, eps=o.eps, weight_decay=o.weight_decay),
     ))
     freeze = bool(config.model.freeze_image_backbone)
     return optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, trainable_labels(params, freeze))
@@ -105,7 +109,7 @@ def init_variables(model: Stage1Model, config: ml_collections.ConfigDict, key: j
     # Initialisers run once: compile them without XLA's (slow, here useless) optimisation passes.
     init = jax.jit(functools.partial(model.init, train=False)).lower(*args).compile(INIT_COMPILER_OPTIONS)
     variables = init(*args)
-    variables = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+    variables = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}  # no intermediates
     if config.model.dav2_checkpoint:
         from cf2loc_jax import torch_checkpoint, weights
 
@@ -128,8 +132,10 @@ def create_state(model, config, key, steps_per_epoch) -> tuple[TrainState, optax
 
 
 def stage1_loss(model: Stage1Model, params, batch_stats, batch: dict, key: jax.Array,
-                d: ml_collections.ConfigDict, train: bool) -> tuple[jax.Array, tuple[dict, Any]]:
-    """The official objective on one batch: 8 noised copies per image, ε-MSE with θ weight."""
+                config: ml_collections.ConfigDict, train: bool) -> tuple[jax.Array, tuple[dict, Any]]:
+    """The official objective on one batch: 8 noised copies per image, eps-MSE with theta weight;
+    plus, with ``model.depth_head`` (ours), ``train.depth_loss_weight`` x L1 on depth40."""
+    d = config.diffusion
     noise_key, dropout_key = jax.random.split(key)
     schedule = diffusion.cosine_schedule(d.train_steps, d.cosine_s)
     x0 = geometry.pose_to_state(batch["pose"], batch["wh"])
@@ -137,12 +143,18 @@ def stage1_loss(model: Stage1Model, params, batch_stats, batch: dict, key: jax.A
     variables = {"params": params, "batch_stats": batch_stats}
     args = (batch["image"], batch["floorplan"], x_t, t, batch["wh"], batch["resolution"])
     if train:
-        eps, updates = model.apply(variables, *args, train=True, rngs={"dropout": dropout_key}, mutable=["batch_stats"])
+        eps, updates = model.apply(variables, *args, train=True, rngs={"dropout": dropout_key},
+                                   mutable=["batch_stats", "intermediates"])
         new_stats = updates["batch_stats"]
     else:
-        eps, new_stats = model.apply(variables, *args, train=False), batch_stats
+        eps, updates = model.apply(variables, *args, train=False, mutable=["intermediates"])
+        new_stats = batch_stats
     terms = diffusion.diffusion_loss_terms(eps, noise)
     loss = terms["xy_noise_loss"] + d.theta_loss_weight * terms["theta_noise_loss"]
+    if model.config.depth_head:
+        (depth,) = updates["intermediates"]["depth"]
+        terms["depth_l1"] = jnp.mean(jnp.abs(depth - batch["depth"]))
+        loss = loss + config.train.depth_loss_weight * terms["depth_l1"]
     return loss, ({"loss": loss, **terms}, new_stats)
 
 
@@ -151,7 +163,7 @@ def train_step(state: TrainState, batch: dict, *, model: Stage1Model, tx: optax.
     """One optimizer step (pure): returns the new state and scalar metrics."""
     key = jax.random.fold_in(state.key, state.step)
     grad_fn = jax.value_and_grad(stage1_loss, argnums=1, has_aux=True)
-    (_, (logs, new_stats)), grads = grad_fn(model, state.params, state.batch_stats, batch, key, config.diffusion, True)
+    (_, (logs, new_stats)), grads = grad_fn(model, state.params, state.batch_stats, batch, key, config, True)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     logs = dict(logs, grad_norm=optax.tree.norm(grads), lr=lr_fn(state.step))
@@ -172,10 +184,10 @@ def jit_train_step(model, tx, config, lr_fn, mesh, state: TrainState):
 # --------------------------------------------------------------------------- validation
 
 
-def validate(model, variables, config, dataset, mesh, max_queries: int = 0) -> dict:
+def validate(model, variables, config, dataset, mesh, max_queries: int = 0, frames=None) -> dict:
     """Stage-1 recall (both conventions), errors and oracle recalls on a validation split."""
     preds = evaluate.run_stage1(model, variables, config, dataset, mesh, config.train.val_batch_size,
-                                config.eval.seed, max_queries, progress=False)
+                                config.eval.seed, max_queries, progress=False, frames=frames)
     xy, th = metrics.pose_errors(preds.pose, preds.true, preds.resolution)
     return {**metrics.summary(xy, th), **metrics.oracle_recalls(preds.particles, preds.true, preds.resolution)}
 
@@ -217,6 +229,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
 
     train_ds = experiment.open_split(config, config.dataset.train_split, progress)
     val_ds = experiment.open_split(config, config.dataset.val_split, progress)
+    val_frames = experiment.validation_frames(config, val_ds)
     loader = stage1_loader(train_ds, data_cfg, training=True)
     steps_per_epoch = loader.steps_per_epoch
     if steps_per_epoch == 0:
@@ -228,7 +241,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
 
     model = experiment.build_model(config)
     state, tx = create_state(model, config, jax.random.PRNGKey(config.seed), steps_per_epoch)
-    lr_fn = lr_schedule(config.optim, steps_per_epoch, config.train.epochs)
+    lr_fn = lr_schedule(config.optim, steps_per_epoch, config.train.epochs, config.train.max_steps)
     ckpt = checkpoints.RunCheckpoints(workdir, keep_latest=config.train.keep_checkpoints)
     restored = ckpt.restore_latest({"params": state.params, "batch_stats": state.batch_stats},
                                    {"step": state.step, "opt_state": state.opt_state, "key": state.key})
@@ -269,7 +282,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
                 writer.write(rec)
                 bar.set_postfix(loss=f"{rec['loss']:.4f}", lr=f"{rec['lr']:.2e}")
             if step % eval_every == 0 or step == total_steps:
-                last_val = validate(model, state.variables(), config, val_ds, mesh, config.train.val_max_queries)
+                last_val = validate(model, state.variables(), config, val_ds, mesh, config.train.val_max_queries,
+                                    val_frames)
                 writer.write({"step": step, "epoch": step / steps_per_epoch, "split": "val", **last_val})
                 value = last_val.get(config.train.best_metric, -math.inf)
                 bar.write(f"[val] step {step}: " + ", ".join(

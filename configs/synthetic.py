@@ -1,11 +1,19 @@
 """The embedded default: CPU-sized stage 1 on the synthetic world (what bin/quickstart trains).
 
-Same architecture family as the official model, scaled to a 2-core CPU: a small trainable CNN
-replaces the frozen DA-V2 ViT (no pretrained weights can be downloaded here), images are
-120x224 instead of 360x640 and the floorplan input is 128x128 (16x16 map tokens) instead of
-256x256. Everything else (diffusion, 8 training particles, DDIM, KDE, rot90 augmentation,
-AdamW) follows the paper. Generate the data with
-``python -m cf2loc_jax.synthetic --out data/synthetic --preset small ...`` (bin/quickstart does).
+Same architecture family as the official model, scaled to a 2-core CPU and a ~12 minute budget.
+Deviations from configs/s3d.py (each a config field, see README "Deviations"):
+
+- image backbone: a small trainable CNN instead of the frozen DA-V2 ViT-S (no pretrained weights
+  can be downloaded here), images 60x112 instead of 360x640 (the renderer writes 120x224, the
+  pipeline downsizes), a 4x14 image-token grid;
+- depth head: the CNN learns from scratch, so an auxiliary L1 loss on depth40 (which every
+  dataset layout carries) stands in for DA-V2's depth pretraining; measured on the synthetic
+  test split it roughly doubles coarse 1 m recall at this budget (README);
+- floorplan 64x64 (8x8 map tokens) and ResNet widths (32, 64) instead of 256x256 and (64, 128);
+- per-step cosine LR with warmup (few epochs).
+
+Everything else (diffusion, 8 training particles, 64 particles x 10 DDIM steps, KDE pick, rot90
+augmentation p=0.5, AdamW, weight decay, clipping) follows the paper.
 """
 
 from cf2loc_jax.experiment import stage1_base
@@ -16,25 +24,29 @@ def get_config():
     c.dataset.layout = "s3d"
     c.dataset.root = "data/synthetic"
 
-    c.data.image_size = (120, 224)
-    c.data.floorplan_size = (128, 128)
+    c.data.image_size = (60, 112)
+    c.data.floorplan_size = (64, 64)
     c.data.batch_size = 16
-    c.data.num_workers = 0  # 2 cores: in-process loading is as fast as workers
+    c.data.num_workers = 0  # 2 cores: in-process loading (with read threads) keeps up
 
     c.model.image_backbone = "cnn"
     c.model.freeze_image_backbone = False
-    c.model.cnn_channels = (32, 64, 96, 128)
-    c.model.image_token_grid = (4, 28)
+    c.model.cnn_channels = (16, 32, 64)
+    c.model.image_token_grid = (4, 14)
+    c.model.map_resnet_widths = (32, 64)
     c.model.coordinate_convention = "metric_cell_center_v1"
+    c.model.depth_head = True
 
-    c.optim.lr = 3e-4
+    c.optim.lr = 5e-4
     c.optim.min_lr = 1e-5
     c.optim.schedule = "cosine_per_step"
     c.optim.warmup_steps = 100
 
-    c.train.epochs = 40
+    c.train.epochs = 30
+    c.train.max_steps = 2000
     c.train.log_every_steps = 25
+    c.train.eval_every_steps = 500
     c.train.val_batch_size = 16
-    c.train.val_max_queries = 64
+    c.train.val_max_queries = 96
     c.eval.batch_size = 16
     return c

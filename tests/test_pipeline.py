@@ -288,3 +288,19 @@ def test_loaders_and_check_import_no_jax():
             "sys.exit(int('jax' in sys.modules))")
     repo = Path(__file__).resolve().parents[1]
     assert subprocess.run([sys.executable, "-c", code], cwd=repo, timeout=60).returncode == 0
+
+
+def test_frames_restrict_the_stream_to_a_subset(tiny_dataset):
+    from cf2loc_jax import experiment
+    from conftest import tiny_config
+
+    c = tiny_config(tiny_dataset, **{"dataset.val_subset_fraction": 0.5})
+    ds = experiment.open_split(c, "train", progress=False)
+    frames = experiment.validation_frames(c, ds)
+    assert len(frames) == round(len(ds) * 0.5) and np.all(np.diff(frames) > 0)
+    np.testing.assert_array_equal(experiment.validation_frames(c, ds), frames)  # fixed by the seed
+    with stage1_loader(ds, experiment.data_config(c), training=False, frames=frames) as loader:
+        got = np.concatenate([b["frame_id"] for b in loader])
+    np.testing.assert_array_equal(got, frames)
+    full = tiny_config(tiny_dataset)
+    assert experiment.validation_frames(full, ds) is None

@@ -156,3 +156,25 @@ def test_one_step_on_eight_devices_equals_one_device(tiny_dataset, tmp_path):
     assert np.isfinite(result["loss"])
     assert result["max_abs_diff"] <= 1e-5, result
     np.testing.assert_allclose(*result["grad_norm"], rtol=1e-5)
+
+
+def test_depth_head_adds_an_auxiliary_loss_that_reaches_the_image_encoder(tiny_dataset):
+    c = tiny_config(tiny_dataset, **{"model.depth_head": True, "train.depth_loss_weight": 2.0})
+    model = experiment.build_model(c)
+    variables = train.init_variables(model, c, jax.random.PRNGKey(0))
+    assert "depth_head" in variables["params"]
+    batch = jax.tree.map(jnp.asarray, _first_batch(c))
+    grad_fn = jax.jit(jax.grad(lambda p: train.stage1_loss(model, p, variables["batch_stats"], batch,
+                                                           jax.random.PRNGKey(1), c, True), has_aux=True))
+    grads, (logs, _) = grad_fn(variables["params"])
+    diff_only = logs["xy_noise_loss"] + logs["theta_noise_loss"]
+    np.testing.assert_allclose(logs["loss"], diff_only + 2.0 * logs["depth_l1"], rtol=1e-6)
+    depth = model.apply(variables, model.apply(variables, batch["image"], batch["floorplan"],
+                                               method=model.encode).image_tokens, method=model.predict_depth)
+    chex.assert_shape(depth, (4, 40))
+    assert float(jnp.min(depth)) > 0.0
+    np.testing.assert_allclose(logs["depth_l1"], jnp.mean(jnp.abs(depth - batch["depth"])), rtol=1e-5)
+    assert float(jnp.abs(grads["depth_head"]["kernel"]).max()) > 0
+    # Without the head (the official model) there is no such parameter and no such term.
+    plain = train.init_variables(experiment.build_model(tiny_config(tiny_dataset)), c, jax.random.PRNGKey(0))
+    assert "depth_head" not in plain["params"]

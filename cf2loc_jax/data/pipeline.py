@@ -67,14 +67,16 @@ class BatchLoader:
     """
 
     def __init__(self, dataset: FrameDataset, config: DataConfig, stage: int, training: bool | None = None,
-                 state: dict | None = None):
+                 state: dict | None = None, frames: np.ndarray | None = None):
         if stage not in (1, 2):
             raise ValueError(f"stage must be 1 or 2, got {stage}")
         self.dataset = dataset
         self.config = config
         self.stage = stage
         self.training = dataset.split == "train" if training is None else bool(training)
-        self.num_frames = len(dataset)
+        # The frame ids the stream draws from (all, or a subset such as a validation subset).
+        self.frames = np.arange(len(dataset)) if frames is None else np.asarray(frames, np.int64)
+        self.num_frames = len(self.frames)
         self._num_rays = int(dataset.scenes[0].depth.shape[1])
         if any(s.depth.shape[1] != self._num_rays for s in dataset.scenes):
             raise InputError("scenes have depth rows of different lengths; cannot batch them", dataset.root)
@@ -91,7 +93,7 @@ class BatchLoader:
         cfg = self.config
         transform_cls = Stage1Transform if self.stage == 1 else Stage2Transform
         transform = transform_cls(self.dataset, cfg, self.training)
-        ds = grain.MapDataset.range(self.num_frames)
+        ds = grain.MapDataset.source(self.frames)
         if self.training:
             ds = ds.shuffle(seed=cfg.seed).repeat()
             seed = cfg.seed
@@ -184,14 +186,14 @@ class BatchLoader:
 
 
 def stage1_loader(dataset: FrameDataset, config: DataConfig, training: bool | None = None,
-                  state: dict | None = None) -> BatchLoader:
+                  state: dict | None = None, frames: np.ndarray | None = None) -> BatchLoader:
     """Stage-1 batches: ``image``, ``floorplan``, ``pose``, ``wh``, ``depth``, ``resolution``,
-    ``rot_k``, ``frame_id`` (see :func:`batch_spec`)."""
-    return BatchLoader(dataset, config, 1, training, state)
+    ``rot_k``, ``frame_id`` (see :func:`batch_spec`); ``frames`` restricts the stream to those ids."""
+    return BatchLoader(dataset, config, 1, training, state, frames)
 
 
 def stage2_loader(dataset: FrameDataset, config: DataConfig, training: bool | None = None,
-                  state: dict | None = None) -> BatchLoader:
+                  state: dict | None = None, frames: np.ndarray | None = None) -> BatchLoader:
     """Stage-2 batches: ``image``, ``local_map``, ``pose``, ``candidate``, ``wh``,
     ``target_dxy_m``, ``target_dtheta``, ``score_target``, ``resolution``, ``rot_k``, ``frame_id``."""
-    return BatchLoader(dataset, config, 2, training, state)
+    return BatchLoader(dataset, config, 2, training, state, frames)
