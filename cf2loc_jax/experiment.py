@@ -17,6 +17,7 @@ import dataclasses
 from typing import Any
 
 import ml_collections
+import numpy as np
 
 from cf2loc_jax.errors import InputError
 
@@ -161,15 +162,13 @@ def build_model(config: ml_collections.ConfigDict):
 
 def example_batch(config: ml_collections.ConfigDict, batch_size: int, num_rays: int = 40) -> dict:
     """Zeros shaped like a stage-1 batch of ``config`` (for ``init`` and shape checks)."""
-    import numpy as np
-
     from cf2loc_jax.data.pipeline import batch_spec
 
     spec = batch_spec(data_config(config), 1, num_rays)
     return {k: np.zeros((batch_size, *shape), dtype) for k, (shape, dtype) in spec.items()}
 
 
-def validation_frames(config: ml_collections.ConfigDict, dataset) -> "np.ndarray | None":
+def validation_frames(config: ml_collections.ConfigDict, dataset) -> np.ndarray | None:
     """The official fixed validation subset: ``val_subset_fraction`` of the frames (at least one),
     drawn once with ``val_subset_seed`` and sorted; None for the whole split. (The official code
     draws with ``torch.randperm``; ours draws the same number with NumPy, so the frames differ.)"""

@@ -9,7 +9,7 @@ oracle recalls over the first N particles follow the official evaluation.
 from __future__ import annotations
 
 import math
-from typing import Iterable, Mapping
+from typing import Mapping
 
 import numpy as np
 

@@ -3,7 +3,6 @@ dropout and BatchNorm modes, and properties of the denoiser (parity itself: test
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import math

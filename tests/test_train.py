@@ -6,7 +6,6 @@ import json
 import os
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import chex
@@ -14,11 +13,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import yaml
 
 from cf2loc_jax import evaluate, experiment, sharding, train
 from cf2loc_jax.data.pipeline import stage1_loader
-from cf2loc_jax.inference import SamplerConfig, query_keys, stage1_localize
+from cf2loc_jax.inference import SamplerConfig, query_keys
 from conftest import tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
