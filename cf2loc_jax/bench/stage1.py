@@ -1,0 +1,471 @@
+"""Stage-1 latency, compile time, memory and FLOP bound, against the official PyTorch code.
+
+``run(quick)`` starts one worker process (``python -m cf2loc_jax.bench.stage1 --worker``) so
+that its peak memory, allocator setting and XLA options are its own; the worker keeps this
+process's CPU affinity, and uses as many threads as the affinity allows (torch:
+``set_num_threads``; XLA sizes its pool from the affinity). ``python -m cf2loc_jax.bench.stage1
+[--quick]`` prints the same JSON. For single-core numbers run it under ``taskset -c N``.
+
+What is measured, for one query (batch 1), random weights, fp32, jitted, every time the
+median (and min) wall time of calls that block until the result is ready:
+
+- ``official_size``: ViT-S backbone at 364x644 (the 360x640 photo padded by the model),
+  256x256 gray map, 64 particles, 10 DDIM steps, top-k KDE (the official S3D model).
+  Pieces of :func:`cf2loc_jax.inference.stage1_localize`: ``backbone`` (ViT patch tokens),
+  ``image_rest`` (the image encoder after the backbone: resize, projection, mixer),
+  ``map_encoder`` (ResNet trunk + map -> image attention), ``context`` (the per-block map
+  keys/values), ``sampler`` (10 DDIM steps from the context and ``x_T``, decoded to pixels),
+  ``sampler_from_encoding`` (context + initial noise + sampler: the scope of the official
+  ``sample_from_context``), ``kde`` (mode pick) and ``end_to_end`` (``stage1_localize``).
+  ``compile_s``: lowering + XLA compilation of each piece, cold (no persistent cache).
+  ``sampler_steps``: the sampler at 1/5/10/20 steps (20 only without ``--quick``).
+- ``synthetic``: the same at ``configs/synthetic.py`` (CNN backbone, 120x224 photo,
+  128x128 map).
+- ``official``: when torch and ``$CF2LOC_OFFICIAL`` (a checkout of the official code) are
+  available, its ``backbone``, ``map_encoder``, ``sampler`` and ``end_to_end`` at batch 1
+  under ``torch.inference_mode`` with the same threads and the same weights
+  (:mod:`cf2loc_jax.bench.official_stage1`); calls alternate with ours round by round, so
+  both see the same machine load, and ``parity`` reports max |ours - official| at full size.
+- ``flops``: XLA's count (``cost_analysis`` of the lowered program) of each piece; the
+  sampler counts one denoiser step times the number of steps (XLA counts a loop body once).
+  ``matmul_gflops``: a jitted 1024^3 fp32 matmul, timed in the same rounds.
+  ``flop_bound_ms = flops / matmul rate``: the time stage 1 would take if all of it ran at
+  dense-matmul speed.
+- ``memory``: peak resident set (``ru_maxrss``) of the worker after each config, before
+  torch is imported; and XLA's buffer sizes (``memory_analysis``) of the end-to-end program.
+- ``targets``: ``sampler_vs_official`` = ours ``sampler_from_encoding`` / official
+  ``sampler`` (target <= 1/3) and ``end_to_end_vs_flop_bound`` = ours ``end_to_end`` /
+  ``flop_bound_ms`` (target <= 1.3). Ratios are medians of per-round ratios (the machine's
+  speed drifts between rounds; calls within a round see the same load).
+- ``allocator``: the worker lets glibc keep freed memory (:func:`tune_allocator`): XLA
+  allocates its buffers on every call and glibc otherwise returns any buffer over 32 MiB to
+  the kernel, so each call page-faults its large buffers in again (the ViT attention
+  logits are 34 MiB per layer); on this machine that cost ~2x in the backbone, for torch as
+  much as for us. Without ``--quick`` a second worker measures the backbone and end to end
+  with glibc's default for comparison (``default_allocator``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import ctypes.util
+import functools
+import json
+import math
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+TARGET_SAMPLER_VS_OFFICIAL = 1.0 / 3.0
+TARGET_END_TO_END_VS_FLOP_BOUND = 1.3
+MATMUL_N = 1024
+SEED = 0
+# glibc mallopt parameters
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+KEEP_BYTES = 1 << 30
+
+
+def tune_allocator() -> bool:
+    """Let glibc keep freed memory for reuse instead of unmapping it (process-wide).
+
+    Raises the mmap and trim thresholds to 1 GiB: large buffers then come from the heap and
+    stay mapped after ``free``, so the next call reuses them without page faults. Costs no
+    more memory than the peak the process reaches anyway. Returns whether glibc accepted.
+    """
+    name = ctypes.util.find_library("c")
+    if not name:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        ok = libc.mallopt(M_MMAP_THRESHOLD, ctypes.c_int(KEEP_BYTES)) == 1
+        return ok and libc.mallopt(M_TRIM_THRESHOLD, ctypes.c_int(KEEP_BYTES)) == 1
+    except (OSError, AttributeError):
+        return False
+
+
+def _peak_rss_mb() -> float:
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+
+
+def _cpus() -> list[int]:
+    return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+
+
+# ------------------------------------------------------------------------------ timing
+
+
+def _summary(times_ms: list[float]) -> dict:
+    return {"median_ms": round(statistics.median(times_ms), 3), "min_ms": round(min(times_ms), 3), "repeats": len(times_ms)}
+
+
+def _paired_ratio(a: list[float], b: list[float]) -> float:
+    return float(np.median(np.asarray(a) / np.asarray(b)))
+
+
+def interleaved(fns: dict[str, Callable[[], Any]], rounds: int, desc: str) -> dict[str, list[float]]:
+    """Call every function once per round, in order, for ``rounds`` rounds (after one warm-up
+    call each); milliseconds per call. Each function must block until its result is ready."""
+    from tqdm import tqdm
+
+    for f in fns.values():
+        f()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in tqdm(range(rounds), desc=desc, file=sys.stderr, leave=False):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            f()
+            times[k].append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+# ------------------------------------------------------------------------------ our side
+
+
+class Compiled:
+    """One jitted piece: compiled once (timed), called with fixed arguments."""
+
+    def __init__(self, fn: Callable, *args, count_flops: bool = True):
+        import jax
+
+        t0 = time.perf_counter()
+        lowered = jax.jit(fn).lower(*args)
+        t1 = time.perf_counter()
+        self.compiled = lowered.compile()
+        t2 = time.perf_counter()
+        self.lower_s, self.compile_s = t1 - t0, t2 - t1
+        self.flops = float(lowered.cost_analysis().get("flops", 0.0)) if count_flops else 0.0
+        self.args = args
+
+    def __call__(self):
+        import jax
+
+        return jax.block_until_ready(self.compiled(*self.args))
+
+    def memory(self) -> dict:
+        m = self.compiled.memory_analysis()
+        fields = ("argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes", "generated_code_size_in_bytes")
+        return {f.replace("_in_bytes", "_mb"): round(getattr(m, f, 0) / 2**20, 2) for f in fields} if m else {}
+
+
+def random_variables(model, batch: dict, seed: int = SEED) -> Any:
+    """Seeded variables without compiling ``init``: normal / sqrt(fan_in), BN variances in [0.5, 1.5]."""
+    import jax
+    import jax.numpy as jnp
+
+    shapes = jax.eval_shape(
+        functools.partial(model.init, train=False), jax.random.PRNGKey(0), batch["image"], batch["floorplan"],
+        jnp.zeros((1, 1, 4)), jnp.zeros((1, 1), jnp.int32), batch["wh"], batch["resolution"],
+    )
+    rng = np.random.default_rng(seed)
+
+    def fill(path, leaf):
+        if jax.tree_util.keystr(path).endswith("['var']"):
+            return rng.uniform(0.5, 1.5, leaf.shape).astype(np.float32)
+        fan_in = leaf.shape[-2] if len(leaf.shape) >= 2 else 1
+        return (rng.standard_normal(leaf.shape) / math.sqrt(fan_in)).astype(np.float32)
+
+    return jax.tree_util.tree_map_with_path(fill, shapes)
+
+
+def query_inputs(config, seed: int = SEED) -> dict:
+    """One query shaped like ``config``'s data: photo (normalised-like noise), map, size, key."""
+    from cf2loc_jax import experiment, inference
+
+    batch = experiment.example_batch(config, 1)
+    rng = np.random.default_rng(seed)
+    batch["image"] = rng.standard_normal(batch["image"].shape).astype(np.float32)
+    batch["floorplan"] = (rng.uniform(0, 1, batch["floorplan"].shape) > 0.1).astype(np.float32)
+    h, w = batch["floorplan"].shape[1:3]
+    batch["wh"] = np.array([[w * 2.0, h * 2.0]], np.float32)  # full-resolution map px
+    batch["resolution"] = np.array([0.02], np.float32)
+    batch["keys"] = inference.query_keys(seed, np.arange(1))
+    return batch
+
+
+def our_pieces(config, variables=None, steps: tuple[int, ...] = ()) -> dict:
+    """Compile every piece of stage 1 at ``config`` -> ``{"pieces", "steps", "x"}``."""
+    import flax.linen as nn
+    import jax
+
+    from cf2loc_jax import experiment, geometry, inference
+    from cf2loc_jax.stage1 import Stage1Model
+
+    model = experiment.build_model(config)
+    x = query_inputs(config)
+    v = variables if variables is not None else random_variables(model, x)
+    sampler = inference.SamplerConfig.from_config(config)
+
+    def apply(method):
+        return functools.partial(model.apply, method=method)
+
+    def image_rest(v, image, features):
+        def intercept(next_fun, args, kwargs, context):
+            if context.module.name == "backbone" and context.method_name == "__call__":
+                return features
+            return next_fun(*args, **kwargs)
+
+        with nn.intercept_methods(intercept):
+            return model.apply(v, image, method=lambda m, im: m.image_encoder(im))
+
+    def sample(v, ctx, x_T, wh, cfg=sampler):
+        return geometry.state_to_pose(inference.sample_particles(model, v, ctx, x_T, cfg), wh[:, None, :])
+
+    def from_encoding(v, enc, wh, res, keys):
+        ctx = model.apply(v, enc, wh, res, method=Stage1Model.context)
+        return sample(v, ctx, inference.initial_noise(keys, sampler.num_particles), wh)
+
+    def denoise_step(v, state, t, ctx):
+        return model.apply(v, state, t, ctx, method=Stage1Model.denoise)
+
+    p: dict[str, Compiled] = {}
+    p["backbone"] = Compiled(apply(Stage1Model.backbone_features), v, x["image"])
+    features = p["backbone"]()
+    p["image_rest"] = Compiled(image_rest, v, x["image"], features)
+    tokens, _ = model.apply(v, x["image"], method=lambda m, im: m.image_encoder(im))
+    p["map_encoder"] = Compiled(apply(lambda m, fp, t: m.map_encoder(fp, t)), v, x["floorplan"], tokens)
+    encoding = jax.jit(apply(Stage1Model.encode))(v, x["image"], x["floorplan"])
+    p["context"] = Compiled(apply(Stage1Model.context), v, encoding, x["wh"], x["resolution"])
+    ctx = p["context"]()
+    x_T = inference.initial_noise(x["keys"], sampler.num_particles)
+    p["sampler"] = Compiled(sample, v, ctx, x_T, x["wh"], count_flops=False)
+    p["sampler_from_encoding"] = Compiled(from_encoding, v, encoding, x["wh"], x["resolution"], x["keys"], count_flops=False)
+    particles = p["sampler"]()
+    p["kde"] = Compiled(functools.partial(inference.pick_modes, sampler=sampler), particles, x["resolution"])
+    p["end_to_end"] = Compiled(
+        functools.partial(inference.stage1_localize, model, sampler=sampler),
+        v, x["image"], x["floorplan"], x["wh"], x["resolution"], x["keys"], count_flops=False,
+    )
+    t = np.zeros((1, sampler.num_particles), np.int32)
+    step = Compiled(denoise_step, v, x_T, t, ctx)
+    p["sampler"].flops = step.flops * sampler.num_steps
+    by_steps = {
+        s: Compiled(functools.partial(sample, cfg=inference.SamplerConfig.from_config(config, num_steps=s)),
+                    v, ctx, x_T, x["wh"], count_flops=False)
+        for s in steps if s != sampler.num_steps
+    }
+    if sampler.num_steps in steps:
+        by_steps[sampler.num_steps] = p["sampler"]
+    flops = {k: p[k].flops for k in ("backbone", "image_rest", "map_encoder", "context", "sampler", "kde")}
+    flops["stage1"] = sum(flops.values())
+    return {"pieces": p, "steps": by_steps, "x": x, "x_T": x_T, "variables": v, "model": model,
+            "flops": flops, "denoise_step_flops": step.flops, "encoding": encoding, "sampler_config": sampler}
+
+
+def _matmul_probe():
+    import jax
+    import jax.numpy as jnp
+
+    a = jnp.asarray(np.random.default_rng(1).standard_normal((MATMUL_N, MATMUL_N)).astype(np.float32))
+    return Compiled(jnp.matmul, a, a)
+
+
+def _pieces_report(ours: dict, times: dict[str, list[float]]) -> dict:
+    out = {}
+    for k, c in ours["pieces"].items():
+        if k in times:
+            out[k] = dict(_summary(times[k]), compile_s=round(c.compile_s, 2), lower_s=round(c.lower_s, 2))
+    return out
+
+
+def _rates(times_ms: list[float]) -> list[float]:
+    return [2.0 * MATMUL_N**3 / (t * 1e-3) / 1e9 for t in times_ms]
+
+
+# ------------------------------------------------------------------------------ worker
+
+
+def _official_variables(official, config):
+    """Our variables from the official model's (randomised) state dict."""
+    from cf2loc_jax import experiment, weights
+
+    return weights.convert_stage1(official.state, experiment.model_config(config)).variables
+
+
+def _parity(ours: dict, reference: dict) -> dict:
+    """Max |ours - official| at full size for the same weights and initial noise."""
+    import jax
+
+    from cf2loc_jax import geometry, inference
+
+    model, v, x, enc = ours["model"], ours["variables"], ours["x"], ours["encoding"]
+    backbone = ours["pieces"]["backbone"]()
+    ctx = ours["pieces"]["context"]()
+    states = jax.jit(lambda v, c, n: inference.sample_particles(model, v, c, n, ours["sampler_config"]))(v, ctx, ours["x_T"])
+    particles = geometry.state_to_pose(states, x["wh"][:, None, :])
+    diff = {
+        "backbone": (backbone.reshape(reference["backbone"].shape), reference["backbone"]),
+        "image_tokens": (enc.image_tokens, reference["image_tokens"]),
+        "image_global": (enc.image_global, reference["image_global"]),
+        "map_tokens": (enc.map_tokens, reference["map_tokens"]),
+        "particles_px": (particles, reference["particles"]),
+    }
+    return {k: float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for k, (a, b) in diff.items()}
+
+
+def worker(quick: bool, allocator: str = "tuned", only_main: bool = False) -> dict:
+    """Everything :func:`run` reports, measured in this process (see the module docstring)."""
+    tuned = tune_allocator() if allocator == "tuned" else False
+    import jax
+
+    from cf2loc_jax import configlib, experiment
+    from cf2loc_jax.bench import official_stage1
+
+    jax.config.update("jax_enable_compilation_cache", False)
+    cpus = _cpus()
+    rounds_big, rounds_small = (3, 10) if quick else (10, 30)
+    steps = (1, 5, 10) if quick else (1, 5, 10, 20)
+    results: dict[str, Any] = {}
+    memory: dict[str, Any] = {"peak_rss_mb_start": _peak_rss_mb()}
+    probe = _matmul_probe()
+
+    # ---- synthetic config (ours only: the official code has no CPU-sized model)
+    if not only_main:
+        syn = our_pieces(configlib.load(ROOT / "configs" / "synthetic.py"), steps=steps)
+        fns = {k: c for k, c in syn["pieces"].items()}
+        fns.update({f"steps_{s}": c for s, c in syn["steps"].items()})
+        times = interleaved(fns, rounds_small, "stage1 synthetic")
+        results["synthetic"] = {
+            "pieces": _pieces_report(syn, times),
+            "sampler_steps": {str(s): _summary(times[f"steps_{s}"]) for s in syn["steps"]},
+            "flops": syn["flops"],
+            "memory": {"end_to_end_xla": syn["pieces"]["end_to_end"].memory()},
+        }
+        memory["peak_rss_mb_after_synthetic"] = _peak_rss_mb()
+        del syn, fns
+
+    # ---- official size
+    config = experiment.stage1_base()
+    why_not = official_stage1.available()
+    stack = contextlib.ExitStack()
+    official = None if why_not else stack.enter_context(official_stage1.Official(threads=len(cpus)))
+    variables = _official_variables(official, config) if official else None
+    ours = our_pieces(config, variables, steps=() if only_main else steps)
+    memory["peak_rss_mb_after_official_size"] = _peak_rss_mb()  # torch imported before when official
+    memory["end_to_end_xla"] = ours["pieces"]["end_to_end"].memory()
+
+    big = {"ours/end_to_end": ours["pieces"]["end_to_end"], "ours/backbone": ours["pieces"]["backbone"], "matmul": probe}
+    small = {f"ours/{k}": c for k, c in ours["pieces"].items() if k not in ("end_to_end", "backbone")}
+    if not only_main:
+        small.update({f"ours/steps_{s}": c for s, c in ours["steps"].items()})
+    small["matmul"] = probe
+    parity = None
+    if official is not None:
+        x = ours["x"]
+        ox = official.inputs(x["image"], x["floorplan"], x["wh"])
+        op = official.pieces(ox)
+        big.update({"official/end_to_end": op["end_to_end"], "official/backbone": op["backbone"]})
+        small.update({"official/map_encoder": op["map_encoder"], "official/sampler": op["sampler"]})
+        if not quick and not only_main:
+            small.update({f"official/steps_{s}": official.sampler_steps(ox, s) for s in steps})
+        parity = _parity(ours, official.reference(ox, np.asarray(ours["x_T"])))
+    t_big = interleaved(big, rounds_big, "stage1 official size (large pieces)")
+    t_small = interleaved(small, rounds_small, "stage1 official size (small pieces)")
+    times = {k.split("/", 1)[1]: v for k, v in {**t_big, **t_small}.items() if k.startswith("ours/")}
+    flops = ours["flops"]
+    rate_big = _rates(t_big["matmul"])
+    bound_ms = [flops["stage1"] / (r * 1e9) * 1e3 for r in rate_big]
+    main: dict[str, Any] = {
+        "pieces": _pieces_report(ours, times),
+        "flops": flops,
+        "denoise_step_flops": ours["denoise_step_flops"],
+        "matmul_gflops": {"median": round(statistics.median(rate_big), 1), "max": round(max(rate_big), 1),
+                          "median_small_rounds": round(statistics.median(_rates(t_small["matmul"])), 1)},
+        "flop_bound_ms": round(statistics.median(bound_ms), 1),
+        "end_to_end_vs_flop_bound": round(_paired_ratio(t_big["ours/end_to_end"], bound_ms), 3),
+    }
+    if not only_main:
+        main["sampler_steps"] = {str(s): _summary(times[f"steps_{s}"]) for s in ours["steps"]}
+    targets = {"end_to_end_vs_flop_bound": {"value": main["end_to_end_vs_flop_bound"],
+                                            "target": TARGET_END_TO_END_VS_FLOP_BOUND,
+                                            "met": main["end_to_end_vs_flop_bound"] <= TARGET_END_TO_END_VS_FLOP_BOUND}}
+    if official is not None:
+        off = {k.split("/", 1)[1]: _summary(v) for k, v in {**t_big, **t_small}.items() if k.startswith("official/")}
+        main["official"] = off
+        main["ours_vs_official"] = {
+            "backbone": round(_paired_ratio(t_big["ours/backbone"], t_big["official/backbone"]), 3),
+            "map_encoder": round(_paired_ratio(t_small["ours/map_encoder"], t_small["official/map_encoder"]), 3),
+            "sampler": round(_paired_ratio(t_small["ours/sampler_from_encoding"], t_small["official/sampler"]), 3),
+            "end_to_end": round(_paired_ratio(t_big["ours/end_to_end"], t_big["official/end_to_end"]), 3),
+        }
+        main["official_vs_flop_bound"] = round(_paired_ratio(t_big["official/end_to_end"], bound_ms), 3)
+        main["parity_max_abs_diff"] = parity
+        v = main["ours_vs_official"]["sampler"]
+        targets["sampler_vs_official"] = {"value": v, "target": round(TARGET_SAMPLER_VS_OFFICIAL, 4),
+                                          "met": v <= TARGET_SAMPLER_VS_OFFICIAL}
+    else:
+        main["official"] = f"not measured: {why_not}"
+        targets["sampler_vs_official"] = f"not measured: {why_not}"
+    stack.close()
+    memory["peak_rss_mb_end"] = _peak_rss_mb()
+    results["official_size"] = main
+    results["memory"] = memory
+    results["targets"] = targets
+    results["threads"] = {"cpus": cpus, "threads": len(cpus), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                          "allocator": "glibc, mmap/trim thresholds 1 GiB" if tuned else "glibc default"}
+    results["rounds"] = {"large_pieces": rounds_big, "small_pieces": rounds_small}
+    return results
+
+
+def _run_worker(quick: bool, allocator: str, only_main: bool) -> dict:
+    with tempfile.TemporaryDirectory(prefix="cf2loc_bench_stage1_") as tmp:
+        out = os.path.join(tmp, "result.json")
+        cmd = [sys.executable, "-m", "cf2loc_jax.bench.stage1", "--worker", out, "--allocator", allocator]
+        cmd += ["--quick"] * quick + ["--only-main"] * only_main
+        subprocess.run(cmd, cwd=ROOT, check=True)
+        with open(out) as f:
+            return json.load(f)
+
+
+def run(quick: bool = False) -> dict:
+    """Stage-1 benchmark (module docstring): one worker process, plus (full) one with glibc's
+    default allocator for comparison."""
+    import jax
+
+    t0 = time.perf_counter()
+    results = _run_worker(quick, "tuned", only_main=False)
+    if not quick:
+        default = _run_worker(quick, "default", only_main=True)["official_size"]
+        results["default_allocator"] = {
+            "backbone": default["pieces"]["backbone"], "end_to_end": default["pieces"]["end_to_end"],
+            "official": default.get("official"), "end_to_end_vs_flop_bound": default["end_to_end_vs_flop_bound"],
+        }
+    return {
+        "area": "stage1",
+        "results": results,
+        "context": {
+            "official_size": "ViT-S 364x644 (360x640 padded), 256x256 gray map, 64 particles, 10 DDIM steps, top-k KDE",
+            "synthetic": "configs/synthetic.py: CNN backbone, 120x224 photo, 128x128 map",
+            "batch": 1, "dtype": "float32", "weights": "random (the official model's, converted, when measured)",
+            "backend": jax.default_backend(), "jax": jax.__version__, "wall_s": round(time.perf_counter() - t0, 1),
+        },
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer rounds, no 20-step sampler")
+    parser.add_argument("--worker", metavar="OUT", help=argparse.SUPPRESS)
+    parser.add_argument("--allocator", choices=("tuned", "default"), default="tuned", help=argparse.SUPPRESS)
+    parser.add_argument("--only-main", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.worker:
+        res = worker(args.quick, args.allocator, args.only_main)
+        with open(args.worker, "w") as f:
+            json.dump(res, f)
+        return
+    print(json.dumps(run(args.quick), indent=2, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()
