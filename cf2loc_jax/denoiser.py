@@ -33,11 +33,13 @@ from cf2loc_jax.encoders.layers import (
     LayerNorm,
     Linear,
     attention_weights,
+    gelu,
     merge_heads,
     split_heads,
 )
 from cf2loc_jax.encoders.map_encoder import CONVENTIONS, LEGACY_CONVENTION, METRIC_CONVENTION
 
+RELATIVE_BIAS_HIDDEN = 32  # official relative_bias: Linear(4, 32) -> GELU -> Linear(32, heads)
 MapKV = tuple[tuple[jax.Array, jax.Array], ...]  # per block: keys, values [B, heads, N, head_dim]
 
 
@@ -88,10 +90,15 @@ class RelativePose:
             raise ValueError(f"coordinate convention must be one of {CONVENTIONS}, got {self.convention!r}")
 
     def features(
-        self, state: jax.Array, coords: jax.Array, wh: jax.Array, map_res: jax.Array | float
+        self,
+        state: jax.Array,
+        coords: jax.Array,
+        wh: jax.Array,
+        map_res: jax.Array | float,
+        axis: int = -1,
     ) -> jax.Array:
         """``state [B, P, 4]``, token ``coords [N, 2]``, ``wh [B, 2]`` px, ``map_res`` m/px
-        (scalar or ``[B]``) -> ``[B, P, N, 4]``."""
+        (scalar or ``[B]``) -> ``[B, P, N, 4]`` (the 4 features stacked on ``axis``)."""
         b = state.shape[0]
         angle = _normalize(state[..., 2:4])
         sin_t, cos_t = angle[..., 0:1], angle[..., 1:2]  # [B, P, 1]
@@ -108,7 +115,42 @@ class RelativePose:
             local_x = jnp.clip(local_x, -self.max_m, self.max_m) / self.scale_m
             local_y = jnp.clip(local_y, -self.max_m, self.max_m) / self.scale_m
             dist = jnp.clip(dist, 0.0, self.max_m) / self.scale_m
-        return jnp.stack([local_x, local_y, dist, dist * dist], axis=-1)
+        return jnp.stack([local_x, local_y, dist, dist * dist], axis=axis)
+
+
+class RelativeBias(nn.Module):
+    """``MLP(4 -> hidden -> heads)`` (names ``fc1``, ``fc2``) of the relative-pose features,
+    computed channels-first: ``[B, 4, P, N] -> [B, heads, P, N]``, the attention-logit layout.
+
+    Same function and parameters as ``MLP(hidden, heads)`` on ``[B, P, N, 4]`` (the official
+    ``relative_bias``), arranged for the CPU, where this MLP is most of a sampler step (64
+    particles x 1024 map tokens x 32 hidden units per block and step; ``bench.stage1``): the
+    first layer is four broadcast multiply-adds that XLA fuses with the GELU into one loop (as
+    a matmul with a contraction of 4 it ran as a separate, memory-bound call: 2.4x slower
+    with the erfc-based GELU), and the second contracts the hidden axis straight into
+    ``[B, heads, P*N]``, so the result needs no transpose. (Processing ``P*N`` in cache-sized
+    chunks was measured too: within noise, not kept.)
+    """
+
+    hidden: int
+    heads: int
+
+    def setup(self):
+        self.fc1 = Linear(self.hidden)
+        self.fc2 = Linear(self.heads)
+
+    def __call__(self, features: jax.Array) -> jax.Array:
+        chex.assert_rank(features, 4)
+        b, f, p, n = features.shape
+        w1, b1 = self.fc1.weights(f)
+        w2, b2 = self.fc2.weights(self.hidden)
+        x = features.reshape(b, f, 1, p * n)
+        h = b1[:, None]
+        for i in range(f):
+            h = h + x[:, i] * w1[i][:, None]  # [B, hidden, P*N]
+        w2 = jnp.broadcast_to(w2, (b,) + w2.shape)
+        out = jnp.einsum("bjh,bjm->bhm", w2, gelu(h)) + b2[:, None]
+        return out.reshape(b, self.heads, p, n)
 
 
 class PoseMapCrossAttention(nn.Module):
@@ -126,7 +168,7 @@ class PoseMapCrossAttention(nn.Module):
         self.key = Linear(self.dim)
         self.value = Linear(self.dim)
         self.output = Linear(self.dim)
-        self.relative_bias = MLP(32, self.num_heads)
+        self.relative_bias = RelativeBias(RELATIVE_BIAS_HIDDEN, self.num_heads)
         self.attn_dropout = nn.Dropout(self.dropout)
 
     def project_map(self, map_tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -140,8 +182,8 @@ class PoseMapCrossAttention(nn.Module):
         key, value = kv
         q = split_heads(self.query(pose_tokens), self.num_heads)  # [B, H, P, D]
         chex.assert_equal_shape_prefix([q, key], 2)
-        rel = self.relative.features(state, coords, wh, map_res)
-        bias = self.relative_bias(rel).transpose(0, 3, 1, 2)  # [B, H, P, N]
+        rel = self.relative.features(state, coords, wh, map_res, axis=1)  # [B, 4, P, N]
+        bias = self.relative_bias(rel)  # [B, H, P, N]
         probs = self.attn_dropout(attention_weights(q, key, bias), deterministic=not train)
         return self.output(merge_heads(jnp.matmul(probs, value)))
 

@@ -22,9 +22,17 @@ import jax.numpy as jnp
 Initializer = Callable[..., jax.Array]
 
 
+SQRT_HALF = 0.7071067811865476
+
+
 def gelu(x: jax.Array) -> jax.Array:
-    """``torch.nn.GELU()``: the exact erf form (``jax.nn.gelu`` defaults to the tanh form)."""
-    return jax.nn.gelu(x, approximate=False)
+    """``torch.nn.GELU()``: the exact form ``x * 0.5 * (1 + erf(x / sqrt(2)))``, as PyTorch writes it.
+
+    ``jax.nn.gelu(approximate=False)`` computes the same function through ``erfc`` with two
+    polynomial branches and a select; on the CPU that is twice the cost of ``lax.erf`` (measured
+    in ``bench.stage1``: the denoiser's relative-bias MLP evaluates 42M GELUs per query).
+    """
+    return x * 0.5 * (1.0 + jax.lax.erf(x * jnp.asarray(SQRT_HALF, x.dtype)))
 
 
 def uniform_init(bound: float) -> Initializer:
@@ -51,16 +59,23 @@ class Linear(nn.Module):
     bias_init: Initializer | None = None
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        fan_in = x.shape[-1]
+    def weights(self, fan_in: int) -> tuple[jax.Array, jax.Array | None]:
+        """``(kernel [fan_in, features], bias [features] or None)``, created on first use.
+
+        For callers that apply the layer in another arrangement than a matmul over the last
+        axis (the denoiser's relative bias does), with the same parameters and init."""
         bound = 1.0 / math.sqrt(fan_in)
         kernel = self.param(
             "kernel", self.kernel_init or uniform_init(bound), (fan_in, self.features)
         )
+        if not self.use_bias:
+            return kernel, None
+        return kernel, self.param("bias", self.bias_init or uniform_init(bound), (self.features,))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel, bias = self.weights(x.shape[-1])
         y = jnp.matmul(x, kernel)
-        if self.use_bias:
-            y = y + self.param("bias", self.bias_init or uniform_init(bound), (self.features,))
-        return y
+        return y if bias is None else y + bias
 
 
 class Conv2d(nn.Module):
