@@ -1,10 +1,11 @@
 """Stage-1 latency, compile time, memory and FLOP bound, against the official PyTorch code.
 
-``run(quick)`` starts one worker process (``python -m cf2loc_jax.bench.stage1 --worker``) so
-that its peak memory, allocator setting and XLA options are its own; the worker keeps this
-process's CPU affinity, and uses as many threads as the affinity allows (torch:
-``set_num_threads``; XLA sizes its pool from the affinity). ``python -m cf2loc_jax.bench.stage1
-[--quick]`` prints the same JSON. For single-core numbers run it under ``taskset -c N``.
+``run(quick)`` measures in worker processes (``python -m cf2loc_jax.bench.stage1 --worker``),
+so that peak memory, allocator and XLA flags are their own; workers keep this process's CPU
+affinity and use as many threads as it allows (torch: ``set_num_threads``; XLA sizes its
+pool from the affinity); ``settings`` records both. ``python -m cf2loc_jax.bench.stage1
+[--quick]`` prints the same JSON; for single-core numbers run it under ``taskset -c N``.
+``--quick`` takes about 2 minutes on one core, the full run about 8.
 
 What is measured, for one query (batch 1), random weights, fp32, jitted, every time the
 median (and min) wall time of calls that block until the result is ready:
@@ -31,18 +32,31 @@ median (and min) wall time of calls that block until the result is ready:
   ``matmul_gflops``: a jitted 1024^3 fp32 matmul, timed in the same rounds.
   ``flop_bound_ms = flops / matmul rate``: the time stage 1 would take if all of it ran at
   dense-matmul speed.
-- ``memory``: peak resident set (``ru_maxrss``) of the worker after each config, before
-  torch is imported; and XLA's buffer sizes (``memory_analysis``) of the end-to-end program.
+- ``memory``: peak resident set (``ru_maxrss``) of a fresh process that only compiles and
+  runs ``stage1_localize`` (one per config), and XLA's buffer sizes (``memory_analysis``:
+  arguments = the weights, temporaries) of that program.
 - ``targets``: ``sampler_vs_official`` = ours ``sampler_from_encoding`` / official
   ``sampler`` (target <= 1/3) and ``end_to_end_vs_flop_bound`` = ours ``end_to_end`` /
   ``flop_bound_ms`` (target <= 1.3). Ratios are medians of per-round ratios (the machine's
   speed drifts between rounds; calls within a round see the same load).
-- ``allocator``: the worker lets glibc keep freed memory (:func:`tune_allocator`): XLA
-  allocates its buffers on every call and glibc otherwise returns any buffer over 32 MiB to
-  the kernel, so each call page-faults its large buffers in again (the ViT attention
-  logits are 34 MiB per layer); on this machine that cost ~2x in the backbone, for torch as
-  much as for us. Without ``--quick`` a second worker measures the backbone and end to end
-  with glibc's default for comparison (``default_allocator``).
+- ``settings``: the workers run with the process-wide settings we recommend for the CLIs
+  ("tuned"): :func:`tune_allocator` and :data:`TUNED_XLA_FLAGS`. The allocator matters most:
+  XLA allocates its buffers on every call and glibc returns any buffer over 32 MiB to the
+  kernel on ``free``, so each call page-faults its large buffers in again (the ViT attention
+  logits are 34 MiB per layer); on the reference machine that doubled the backbone's time,
+  for torch as for us (the official code runs in the same process, so it gets the same
+  allocator). Without ``--quick`` a last worker measures backbone, sampler and end to end
+  with both settings at their defaults (``default_settings``).
+
+Measured and not kept (``jax.jit(...).lower().compile(compiler_options=...)``, interleaved in
+one process): ``jax.default_matmul_precision`` (fp32 dots are exact at every setting on the
+CPU), ``xla_cpu_use_onednn``, ``xla_cpu_use_xnnpack=false``, turning off the YNNPACK fusions,
+``xla_cpu_enable_fast_math`` (also changes results), the legacy fusion emitters (12% slower);
+in the ViT: query chunking (``lax.map``, 4-32 chunks: 7-37% slower attention; XLA already
+fuses q k^T, softmax and p v into one YNNPACK call), per-head loops, an einsum-built fused
+qkv in head-major layout and a pre-transposed key, softmax normalised after ``p v``: all
+within the noise. ``xla_cpu_multi_thread_eigen`` and ``--xla_cpu_use_thunk_runtime`` do not
+apply to this runtime (dots and their fusions run through YNNPACK on XLA's own thread pool).
 """
 
 from __future__ import annotations
@@ -74,6 +88,10 @@ SEED = 0
 # glibc mallopt parameters
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
 KEEP_BYTES = 1 << 30
+# XLA:CPU emits 256-bit vectors by default even where AVX-512 exists; 512-bit vectors make the
+# denoiser's GELU loops ~15% faster (the sampler ~10%), other pieces unchanged (bench runs).
+TUNED_XLA_FLAGS = ("--xla_cpu_prefer_vector_width=512",)
+SETTINGS = ("tuned", "default")  # tuned: tune_allocator() + TUNED_XLA_FLAGS; default: neither
 
 
 def tune_allocator() -> bool:
@@ -193,8 +211,9 @@ def query_inputs(config, seed: int = SEED) -> dict:
     return batch
 
 
-def our_pieces(config, variables=None, steps: tuple[int, ...] = ()) -> dict:
-    """Compile every piece of stage 1 at ``config`` -> ``{"pieces", "steps", "x"}``."""
+def our_pieces(config, variables=None, steps: tuple[int, ...] = (), only_end_to_end: bool = False) -> dict:
+    """Compile every piece of stage 1 at ``config`` (or only ``end_to_end``) -> a dict with the
+    compiled ``pieces``, the sampler at other ``steps``, inputs, variables and FLOP counts."""
     import flax.linen as nn
     import jax
 
@@ -228,13 +247,20 @@ def our_pieces(config, variables=None, steps: tuple[int, ...] = ()) -> dict:
     def denoise_step(v, state, t, ctx):
         return model.apply(v, state, t, ctx, method=Stage1Model.denoise)
 
+    def end_to_end() -> Compiled:
+        return Compiled(
+            functools.partial(inference.stage1_localize, model, sampler=sampler),
+            v, x["image"], x["floorplan"], x["wh"], x["resolution"], x["keys"], count_flops=False,
+        )
+
+    if only_end_to_end:
+        return {"pieces": {"end_to_end": end_to_end()}}
     p: dict[str, Compiled] = {}
     p["backbone"] = Compiled(apply(Stage1Model.backbone_features), v, x["image"])
     features = p["backbone"]()
     p["image_rest"] = Compiled(image_rest, v, x["image"], features)
-    tokens, _ = model.apply(v, x["image"], method=lambda m, im: m.image_encoder(im))
-    p["map_encoder"] = Compiled(apply(lambda m, fp, t: m.map_encoder(fp, t)), v, x["floorplan"], tokens)
     encoding = jax.jit(apply(Stage1Model.encode))(v, x["image"], x["floorplan"])
+    p["map_encoder"] = Compiled(apply(lambda m, fp, t: m.map_encoder(fp, t)), v, x["floorplan"], encoding.image_tokens)
     p["context"] = Compiled(apply(Stage1Model.context), v, encoding, x["wh"], x["resolution"])
     ctx = p["context"]()
     x_T = inference.initial_noise(x["keys"], sampler.num_particles)
@@ -242,10 +268,7 @@ def our_pieces(config, variables=None, steps: tuple[int, ...] = ()) -> dict:
     p["sampler_from_encoding"] = Compiled(from_encoding, v, encoding, x["wh"], x["resolution"], x["keys"], count_flops=False)
     particles = p["sampler"]()
     p["kde"] = Compiled(functools.partial(inference.pick_modes, sampler=sampler), particles, x["resolution"])
-    p["end_to_end"] = Compiled(
-        functools.partial(inference.stage1_localize, model, sampler=sampler),
-        v, x["image"], x["floorplan"], x["wh"], x["resolution"], x["keys"], count_flops=False,
-    )
+    p["end_to_end"] = end_to_end()
     t = np.zeros((1, sampler.num_particles), np.int32)
     step = Compiled(denoise_step, v, x_T, t, ctx)
     p["sampler"].flops = step.flops * sampler.num_steps
@@ -262,8 +285,8 @@ def our_pieces(config, variables=None, steps: tuple[int, ...] = ()) -> dict:
             "flops": flops, "denoise_step_flops": step.flops, "encoding": encoding, "sampler_config": sampler}
 
 
-def _matmul_probe():
-    import jax
+def _matmul_probe() -> "Compiled":
+    """The reference rate: a jitted 1024^3 fp32 matmul."""
     import jax.numpy as jnp
 
     a = jnp.asarray(np.random.default_rng(1).standard_normal((MATMUL_N, MATMUL_N)).astype(np.float32))
@@ -313,9 +336,10 @@ def _parity(ours: dict, reference: dict) -> dict:
     return {k: float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for k, (a, b) in diff.items()}
 
 
-def worker(quick: bool, allocator: str = "tuned", only_main: bool = False) -> dict:
-    """Everything :func:`run` reports, measured in this process (see the module docstring)."""
-    tuned = tune_allocator() if allocator == "tuned" else False
+def worker(quick: bool, settings: str = "tuned", only_main: bool = False) -> dict:
+    """Timings of :func:`run` measured in this process (see the module docstring). The XLA
+    flags of ``settings`` must already be in ``$XLA_FLAGS`` (:func:`_run_worker` does that)."""
+    tuned = tune_allocator() if settings == "tuned" else False
     import jax
 
     from cf2loc_jax import configlib, experiment
@@ -326,57 +350,52 @@ def worker(quick: bool, allocator: str = "tuned", only_main: bool = False) -> di
     rounds_big, rounds_small = (3, 10) if quick else (10, 30)
     steps = (1, 5, 10) if quick else (1, 5, 10, 20)
     results: dict[str, Any] = {}
-    memory: dict[str, Any] = {"peak_rss_mb_start": _peak_rss_mb()}
     probe = _matmul_probe()
 
     # ---- synthetic config (ours only: the official code has no CPU-sized model)
     if not only_main:
         syn = our_pieces(configlib.load(ROOT / "configs" / "synthetic.py"), steps=steps)
-        fns = {k: c for k, c in syn["pieces"].items()}
-        fns.update({f"steps_{s}": c for s, c in syn["steps"].items()})
+        fns = dict(syn["pieces"])
+        fns.update({f"steps_{k}": c for k, c in syn["steps"].items()})
         times = interleaved(fns, rounds_small, "stage1 synthetic")
         results["synthetic"] = {
             "pieces": _pieces_report(syn, times),
-            "sampler_steps": {str(s): _summary(times[f"steps_{s}"]) for s in syn["steps"]},
+            "sampler_steps": {str(k): _summary(times[f"steps_{k}"]) for k in syn["steps"]},
             "flops": syn["flops"],
-            "memory": {"end_to_end_xla": syn["pieces"]["end_to_end"].memory()},
         }
-        memory["peak_rss_mb_after_synthetic"] = _peak_rss_mb()
         del syn, fns
 
-    # ---- official size
+    # ---- official size, against the official code when it is available
     config = experiment.stage1_base()
     why_not = official_stage1.available()
-    stack = contextlib.ExitStack()
-    official = None if why_not else stack.enter_context(official_stage1.Official(threads=len(cpus)))
-    variables = _official_variables(official, config) if official else None
-    ours = our_pieces(config, variables, steps=() if only_main else steps)
-    memory["peak_rss_mb_after_official_size"] = _peak_rss_mb()  # torch imported before when official
-    memory["end_to_end_xla"] = ours["pieces"]["end_to_end"].memory()
+    with contextlib.ExitStack() as stack:
+        official = None if why_not else stack.enter_context(official_stage1.Official(threads=len(cpus)))
+        ours = our_pieces(config, _official_variables(official, config) if official else None,
+                          steps=() if only_main else steps)
+        big = {"ours/end_to_end": ours["pieces"]["end_to_end"], "ours/backbone": ours["pieces"]["backbone"], "matmul": probe}
+        small = {f"ours/{k}": c for k, c in ours["pieces"].items() if k not in ("end_to_end", "backbone")}
+        small.update({f"ours/steps_{k}": c for k, c in ours["steps"].items()})
+        small["matmul"] = probe
+        parity = None
+        if official is not None:
+            x = ours["x"]
+            ox = official.inputs(x["image"], x["floorplan"], x["wh"])
+            op = official.pieces(ox)
+            big.update({"official/end_to_end": op["end_to_end"], "official/backbone": op["backbone"]})
+            small.update({"official/map_encoder": op["map_encoder"], "official/sampler": op["sampler"]})
+            if not quick and not only_main:
+                small.update({f"official/steps_{k}": official.sampler_steps(ox, k) for k in steps})
+            parity = _parity(ours, official.reference(ox, np.asarray(ours["x_T"])))
+        t_big = interleaved(big, rounds_big, "stage1 official size (large pieces)")
+        t_small = interleaved(small, rounds_small, "stage1 official size (small pieces)")
 
-    big = {"ours/end_to_end": ours["pieces"]["end_to_end"], "ours/backbone": ours["pieces"]["backbone"], "matmul": probe}
-    small = {f"ours/{k}": c for k, c in ours["pieces"].items() if k not in ("end_to_end", "backbone")}
-    if not only_main:
-        small.update({f"ours/steps_{s}": c for s, c in ours["steps"].items()})
-    small["matmul"] = probe
-    parity = None
-    if official is not None:
-        x = ours["x"]
-        ox = official.inputs(x["image"], x["floorplan"], x["wh"])
-        op = official.pieces(ox)
-        big.update({"official/end_to_end": op["end_to_end"], "official/backbone": op["backbone"]})
-        small.update({"official/map_encoder": op["map_encoder"], "official/sampler": op["sampler"]})
-        if not quick and not only_main:
-            small.update({f"official/steps_{s}": official.sampler_steps(ox, s) for s in steps})
-        parity = _parity(ours, official.reference(ox, np.asarray(ours["x_T"])))
-    t_big = interleaved(big, rounds_big, "stage1 official size (large pieces)")
-    t_small = interleaved(small, rounds_small, "stage1 official size (small pieces)")
     times = {k.split("/", 1)[1]: v for k, v in {**t_big, **t_small}.items() if k.startswith("ours/")}
     flops = ours["flops"]
     rate_big = _rates(t_big["matmul"])
     bound_ms = [flops["stage1"] / (r * 1e9) * 1e3 for r in rate_big]
     main: dict[str, Any] = {
         "pieces": _pieces_report(ours, times),
+        "sampler_steps": {str(k): _summary(times[f"steps_{k}"]) for k in ours["steps"]},
         "flops": flops,
         "denoise_step_flops": ours["denoise_step_flops"],
         "matmul_gflops": {"median": round(statistics.median(rate_big), 1), "max": round(max(rate_big), 1),
@@ -384,14 +403,12 @@ def worker(quick: bool, allocator: str = "tuned", only_main: bool = False) -> di
         "flop_bound_ms": round(statistics.median(bound_ms), 1),
         "end_to_end_vs_flop_bound": round(_paired_ratio(t_big["ours/end_to_end"], bound_ms), 3),
     }
-    if not only_main:
-        main["sampler_steps"] = {str(s): _summary(times[f"steps_{s}"]) for s in ours["steps"]}
-    targets = {"end_to_end_vs_flop_bound": {"value": main["end_to_end_vs_flop_bound"],
-                                            "target": TARGET_END_TO_END_VS_FLOP_BOUND,
-                                            "met": main["end_to_end_vs_flop_bound"] <= TARGET_END_TO_END_VS_FLOP_BOUND}}
+    e2e = main["end_to_end_vs_flop_bound"]
+    targets: dict[str, Any] = {"end_to_end_vs_flop_bound": {
+        "value": e2e, "target": TARGET_END_TO_END_VS_FLOP_BOUND, "met": e2e <= TARGET_END_TO_END_VS_FLOP_BOUND}}
     if official is not None:
-        off = {k.split("/", 1)[1]: _summary(v) for k, v in {**t_big, **t_small}.items() if k.startswith("official/")}
-        main["official"] = off
+        main["official"] = {k.split("/", 1)[1]: _summary(v) for k, v in {**t_big, **t_small}.items()
+                            if k.startswith("official/")}
         main["ours_vs_official"] = {
             "backbone": round(_paired_ratio(t_big["ours/backbone"], t_big["official/backbone"]), 3),
             "map_encoder": round(_paired_ratio(t_small["ours/map_encoder"], t_small["official/map_encoder"]), 3),
@@ -404,41 +421,63 @@ def worker(quick: bool, allocator: str = "tuned", only_main: bool = False) -> di
         targets["sampler_vs_official"] = {"value": v, "target": round(TARGET_SAMPLER_VS_OFFICIAL, 4),
                                           "met": v <= TARGET_SAMPLER_VS_OFFICIAL}
     else:
-        main["official"] = f"not measured: {why_not}"
-        targets["sampler_vs_official"] = f"not measured: {why_not}"
-    stack.close()
-    memory["peak_rss_mb_end"] = _peak_rss_mb()
+        main["official"] = targets["sampler_vs_official"] = f"not measured: {why_not}"
     results["official_size"] = main
-    results["memory"] = memory
     results["targets"] = targets
-    results["threads"] = {"cpus": cpus, "threads": len(cpus), "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                          "allocator": "glibc, mmap/trim thresholds 1 GiB" if tuned else "glibc default"}
+    results["settings"] = {
+        "name": settings, "cpus": cpus, "threads": len(cpus), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "allocator": "glibc, mmap/trim thresholds 1 GiB (tune_allocator)" if tuned else "glibc default",
+    }
     results["rounds"] = {"large_pieces": rounds_big, "small_pieces": rounds_small}
     return results
 
 
-def _run_worker(quick: bool, allocator: str, only_main: bool) -> dict:
+def memory_worker(config_name: str) -> dict:
+    """Peak resident memory of a process that only compiles and runs ``stage1_localize``."""
+    tune_allocator()
+    import jax
+
+    from cf2loc_jax import configlib, experiment
+
+    jax.config.update("jax_enable_compilation_cache", False)
+    before = _peak_rss_mb()
+    config = experiment.stage1_base() if config_name == "official_size" else configlib.load(ROOT / "configs" / "synthetic.py")
+    ours = our_pieces(config, only_end_to_end=True)
+    e2e = ours["pieces"]["end_to_end"]
+    for _ in range(2):
+        e2e()
+    return {"peak_rss_mb": _peak_rss_mb(), "peak_rss_mb_after_imports": before, "end_to_end_xla": e2e.memory()}
+
+
+def _run_worker(args: list[str], settings: str) -> dict:
+    env = dict(os.environ)
+    if settings == "tuned":
+        flags = env.get("XLA_FLAGS", "").split()
+        names = {f.split("=", 1)[0] for f in flags}
+        env["XLA_FLAGS"] = " ".join(flags + [f for f in TUNED_XLA_FLAGS if f.split("=", 1)[0] not in names])
     with tempfile.TemporaryDirectory(prefix="cf2loc_bench_stage1_") as tmp:
         out = os.path.join(tmp, "result.json")
-        cmd = [sys.executable, "-m", "cf2loc_jax.bench.stage1", "--worker", out, "--allocator", allocator]
-        cmd += ["--quick"] * quick + ["--only-main"] * only_main
-        subprocess.run(cmd, cwd=ROOT, check=True)
+        cmd = [sys.executable, "-m", "cf2loc_jax.bench.stage1", "--out", out, "--settings", settings] + args
+        subprocess.run(cmd, cwd=ROOT, env=env, check=True)
         with open(out) as f:
             return json.load(f)
 
 
 def run(quick: bool = False) -> dict:
-    """Stage-1 benchmark (module docstring): one worker process, plus (full) one with glibc's
-    default allocator for comparison."""
+    """Stage-1 benchmark (module docstring): the timing worker and two memory workers with the
+    tuned settings, plus (full) a timing worker with the default ones for comparison."""
     import jax
 
     t0 = time.perf_counter()
-    results = _run_worker(quick, "tuned", only_main=False)
+    results = _run_worker(["--worker"] + ["--quick"] * quick, "tuned")
+    results["memory"] = {name: _run_worker(["--memory", name], "tuned") for name in ("official_size", "synthetic")}
     if not quick:
-        default = _run_worker(quick, "default", only_main=True)["official_size"]
-        results["default_allocator"] = {
-            "backbone": default["pieces"]["backbone"], "end_to_end": default["pieces"]["end_to_end"],
-            "official": default.get("official"), "end_to_end_vs_flop_bound": default["end_to_end_vs_flop_bound"],
+        default = _run_worker(["--worker", "--only-main"], "default")
+        d = default["official_size"]
+        results["default_settings"] = {
+            "pieces": {k: d["pieces"][k] for k in ("backbone", "sampler_from_encoding", "end_to_end")},
+            "official": d["official"], "ours_vs_official": d.get("ours_vs_official"),
+            "end_to_end_vs_flop_bound": d["end_to_end_vs_flop_bound"], "settings": default["settings"],
         }
     return {
         "area": "stage1",
@@ -455,13 +494,15 @@ def run(quick: bool = False) -> dict:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer rounds, no 20-step sampler")
-    parser.add_argument("--worker", metavar="OUT", help=argparse.SUPPRESS)
-    parser.add_argument("--allocator", choices=("tuned", "default"), default="tuned", help=argparse.SUPPRESS)
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--memory", choices=("official_size", "synthetic"), help=argparse.SUPPRESS)
     parser.add_argument("--only-main", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--settings", choices=SETTINGS, default="tuned", help=argparse.SUPPRESS)
+    parser.add_argument("--out", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.worker:
-        res = worker(args.quick, args.allocator, args.only_main)
-        with open(args.worker, "w") as f:
+    if args.worker or args.memory:
+        res = memory_worker(args.memory) if args.memory else worker(args.quick, args.settings, args.only_main)
+        with open(args.out, "w") as f:
             json.dump(res, f)
         return
     print(json.dumps(run(args.quick), indent=2, sort_keys=True))
