@@ -126,10 +126,12 @@ class RelativeBias(nn.Module):
     ``relative_bias``), arranged for the CPU, where this MLP is most of a sampler step (64
     particles x 1024 map tokens x 32 hidden units per block and step; ``bench.stage1``): the
     first layer is four broadcast multiply-adds that XLA fuses with the GELU into one loop (as
-    a matmul with a contraction of 4 it ran as a separate, memory-bound call: 2.4x slower
-    with the erfc-based GELU), and the second contracts the hidden axis straight into
-    ``[B, heads, P*N]``, so the result needs no transpose. (Processing ``P*N`` in cache-sized
-    chunks was measured too: within noise, not kept.)
+    a matmul with a contraction of 4 it runs as a separate call), and the second contracts the
+    hidden axis straight into ``[B, heads, P*N]``, so the result needs no transpose. With the
+    ``lax.erf`` GELU one call went from 6.5-10 ms to 2.1-3 ms on one core (the GELU form is
+    most of that; this arrangement 7-30%, depending on the machine's load). Measured and not
+    kept: processing ``P*N`` in cache-sized chunks, both blocks' MLPs in one call, an erf
+    polynomial evaluated by Estrin's scheme, all within the noise.
     """
 
     hidden: int
