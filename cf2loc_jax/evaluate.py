@@ -189,7 +189,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--modes", choices=("top_k", "mean_shift"), help="mode selection")
     p.add_argument("--no-progress", action="store_true")
     args, rest = p.parse_known_args(argv)
-    runtime.enable_compilation_cache()
+    runtime.configure_cli()
     bad = [a for a in rest if not a.startswith("--config.")]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)}")

@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--true-pose", type=float, nargs=3, metavar=("X_PX", "Y_PX", "THETA"),
                    help="draw a known pose too (green)")
     args, rest = p.parse_known_args(argv)
-    runtime.enable_compilation_cache()
+    runtime.configure_cli()
     bad = [a for a in rest if not a.startswith("--config.")]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)}")

@@ -1,19 +1,30 @@
-"""Process-wide JAX settings for the command-line tools (never applied on import).
+"""Process-wide settings for the command-line tools (never applied on import).
 
-XLA's CPU compiler takes tens of seconds for the training step, so the CLIs keep compiled
-programs in JAX's persistent compilation cache: a resumed run, ``evaluate`` after ``train`` or
-a second ``localize`` skip compiles they have done before. ``CF2LOC_XLA_CACHE`` sets the folder
-(default ``~/.cache/cf2loc_jax/xla``); an empty value turns the cache off.
+- Persistent compilation cache: XLA's CPU compiler takes tens of seconds for the training step,
+  so the CLIs keep compiled programs on disk: a resumed run, ``evaluate`` after ``train`` or a
+  second ``localize`` skip compiles they have done before. ``CF2LOC_XLA_CACHE`` sets the folder
+  (default ``~/.cache/cf2loc_jax/xla``); an empty value turns the cache off.
+- Allocator: XLA allocates its buffers on every call and glibc returns any buffer over 32 MiB
+  to the kernel on ``free``, so each call page-faults its large buffers in again (the ViT's
+  attention logits are 34 MiB per layer). Keeping freed memory mapped doubled the backbone's
+  speed on the reference machine (bench/stage1.py). ``CF2LOC_TUNE_ALLOCATOR=0`` turns it off.
+- XLA flags: XLA:CPU emits 256-bit vectors even where AVX-512 exists; 512-bit vectors make the
+  denoiser ~10% faster. Only applied if set before JAX's backend starts (the CLIs do that first).
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 
 import jax
 
 DEFAULT_CACHE = os.path.join("~", ".cache", "cf2loc_jax", "xla")
 MIN_COMPILE_SECONDS = 1.0  # cache only compiles that cost at least this much
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc mallopt parameters
+KEEP_BYTES = 1 << 30
+TUNED_XLA_FLAGS = ("--xla_cpu_prefer_vector_width=512",)
 
 
 def enable_compilation_cache(path: str | None = None) -> str | None:
@@ -26,3 +37,36 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECONDS)
     return path
+
+
+def tune_allocator() -> bool:
+    """Let glibc keep freed memory for reuse instead of unmapping it (process-wide).
+
+    Raises the mmap and trim thresholds to 1 GiB: large buffers then come from the heap and
+    stay mapped after ``free``, so the next call reuses them without page faults. Costs no more
+    memory than the peak the process reaches anyway. Returns whether glibc accepted.
+    """
+    name = ctypes.util.find_library("c")
+    if not name:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        ok = libc.mallopt(M_MMAP_THRESHOLD, ctypes.c_int(KEEP_BYTES)) == 1
+        return ok and libc.mallopt(M_TRIM_THRESHOLD, ctypes.c_int(KEEP_BYTES)) == 1
+    except (OSError, AttributeError):
+        return False
+
+
+def add_xla_flags(flags: tuple[str, ...] = TUNED_XLA_FLAGS) -> None:
+    """Append ``flags`` to ``XLA_FLAGS`` unless the user set the same flag already."""
+    current = os.environ.get("XLA_FLAGS", "").split()
+    names = {f.split("=", 1)[0] for f in current}
+    os.environ["XLA_FLAGS"] = " ".join(current + [f for f in flags if f.split("=", 1)[0] not in names])
+
+
+def configure_cli() -> None:
+    """What every ``python -m cf2loc_jax.*`` tool does before its first JAX computation."""
+    add_xla_flags()
+    if os.environ.get("CF2LOC_TUNE_ALLOCATOR", "1") != "0":
+        tune_allocator()
+    enable_compilation_cache()

@@ -315,7 +315,7 @@ def main(argv: list[str] | None = None) -> None:
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)}")
     config = configlib.load(args.config, rest)
-    runtime.enable_compilation_cache()
+    runtime.configure_cli()
     result = train_and_evaluate(config, args.workdir, progress=not args.no_progress)
     print(json.dumps(result, indent=2, sort_keys=True))
 

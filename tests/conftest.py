@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from cf2loc_jax import configlib, experiment
@@ -57,7 +59,8 @@ def _compilation_cache(tmp_path_factory):
     # One folder for all xdist workers of this run (basetemp's parent is shared by them).
     root = tmp_path_factory.getbasetemp()
     shared = root.parent if root.name.startswith("popen-gw") else root
-    runtime.enable_compilation_cache(str(shared / "xla_cache"))
+    os.environ["CF2LOC_XLA_CACHE"] = str(shared / "xla_cache")  # also for CLI mains called in tests
+    runtime.enable_compilation_cache()
 
 
 @pytest.fixture(scope="session")

@@ -40,7 +40,7 @@ median (and min) wall time of calls that block until the result is ready:
   ``flop_bound_ms`` (target <= 1.3). Ratios are medians of per-round ratios (the machine's
   speed drifts between rounds; calls within a round see the same load).
 - ``settings``: the workers run with the process-wide settings we recommend for the CLIs
-  ("tuned"): :func:`tune_allocator` and :data:`TUNED_XLA_FLAGS`. The allocator matters most:
+  ("tuned"): :func:`tune_allocator` and :data:`runtime.TUNED_XLA_FLAGS`. The allocator matters most:
   XLA allocates its buffers on every call and glibc returns any buffer over 32 MiB to the
   kernel on ``free``, so each call page-faults its large buffers in again (the ViT attention
   logits are 34 MiB per layer); on the reference machine that doubled the backbone's time,
@@ -85,31 +85,7 @@ TARGET_SAMPLER_VS_OFFICIAL = 1.0 / 3.0
 TARGET_END_TO_END_VS_FLOP_BOUND = 1.3
 MATMUL_N = 1024
 SEED = 0
-# glibc mallopt parameters
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
-KEEP_BYTES = 1 << 30
-# XLA:CPU emits 256-bit vectors by default even where AVX-512 exists; 512-bit vectors make the
-# denoiser's GELU loops ~15% faster (the sampler ~10%), other pieces unchanged (bench runs).
-TUNED_XLA_FLAGS = ("--xla_cpu_prefer_vector_width=512",)
-SETTINGS = ("tuned", "default")  # tuned: tune_allocator() + TUNED_XLA_FLAGS; default: neither
-
-
-def tune_allocator() -> bool:
-    """Let glibc keep freed memory for reuse instead of unmapping it (process-wide).
-
-    Raises the mmap and trim thresholds to 1 GiB: large buffers then come from the heap and
-    stay mapped after ``free``, so the next call reuses them without page faults. Costs no
-    more memory than the peak the process reaches anyway. Returns whether glibc accepted.
-    """
-    name = ctypes.util.find_library("c")
-    if not name:
-        return False
-    try:
-        libc = ctypes.CDLL(name)
-        ok = libc.mallopt(M_MMAP_THRESHOLD, ctypes.c_int(KEEP_BYTES)) == 1
-        return ok and libc.mallopt(M_TRIM_THRESHOLD, ctypes.c_int(KEEP_BYTES)) == 1
-    except (OSError, AttributeError):
-        return False
+SETTINGS = ("tuned", "default")  # tuned: runtime.tune_allocator() + runtime.TUNED_XLA_FLAGS; default: neither
 
 
 def _peak_rss_mb() -> float:
@@ -339,7 +315,7 @@ def _parity(ours: dict, reference: dict) -> dict:
 def worker(quick: bool, settings: str = "tuned", only_main: bool = False) -> dict:
     """Timings of :func:`run` measured in this process (see the module docstring). The XLA
     flags of ``settings`` must already be in ``$XLA_FLAGS`` (:func:`_run_worker` does that)."""
-    tuned = tune_allocator() if settings == "tuned" else False
+    tuned = runtime.tune_allocator() if settings == "tuned" else False
     import jax
 
     from cf2loc_jax import configlib, experiment
@@ -434,7 +410,7 @@ def worker(quick: bool, settings: str = "tuned", only_main: bool = False) -> dic
 
 def memory_worker(config_name: str) -> dict:
     """Peak resident memory of a process that only compiles and runs ``stage1_localize``."""
-    tune_allocator()
+    runtime.tune_allocator()
     import jax
 
     from cf2loc_jax import configlib, experiment
@@ -454,7 +430,7 @@ def _run_worker(args: list[str], settings: str) -> dict:
     if settings == "tuned":
         flags = env.get("XLA_FLAGS", "").split()
         names = {f.split("=", 1)[0] for f in flags}
-        env["XLA_FLAGS"] = " ".join(flags + [f for f in TUNED_XLA_FLAGS if f.split("=", 1)[0] not in names])
+        env["XLA_FLAGS"] = " ".join(flags + [f for f in runtime.TUNED_XLA_FLAGS if f.split("=", 1)[0] not in names])
     with tempfile.TemporaryDirectory(prefix="cf2loc_bench_stage1_") as tmp:
         out = os.path.join(tmp, "result.json")
         cmd = [sys.executable, "-m", "cf2loc_jax.bench.stage1", "--out", out, "--settings", settings] + args
