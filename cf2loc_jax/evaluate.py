@@ -132,13 +132,14 @@ def summarize(dataset: FrameDataset, p: Predictions, seed: int = 0) -> dict[str,
 
 def results_markdown(summary: dict, title: str) -> str:
     s1 = summary["stage1"]
+    n = max(int(k.split("_")[2]) for k in s1 if k.startswith("best_of_"))
     rows = {"CF2Loc stage 1 (coarse)": s1}
     lines = [f"# {title}", "", "Official convention (error <= threshold), %:", "", metrics.table(rows, "le"), "",
              "F3Loc / SemRayLoc convention (error < threshold), %:", "", metrics.table(rows, "lt"), "",
              f"Chance level (uniform random pose in free space): {summary['chance']['recall_le_1m']:.1f}% at 1 m, "
              f"{summary['chance']['recall_le_1m_30deg']:.1f}% at 1 m + 30°.", "",
              f"Median error {s1['median_xy_m']:.2f} m / {s1['median_theta_deg']:.1f}°; "
-             f"best-of-64 oracle at 1 m: {s1['best_of_64_le_1m']:.1f}%.", ""]
+             f"best-of-{n} oracle at 1 m: {s1[f'best_of_{n}_le_1m']:.1f}%.", ""]
     return "\n".join(lines)
 
 

@@ -48,15 +48,17 @@ def recalls(xy_err: np.ndarray, th_err: np.ndarray) -> dict[str, float]:
 
 
 def oracle_recalls(particles_px: np.ndarray, true_px: np.ndarray, resolution) -> dict[str, float]:
-    """Best-of-N (first N particles) recall at 1 m and at 1 m + 30 deg, ``<=`` as the official."""
+    """Best-of-N (first N particles) recall at 1 m and at 1 m + 30 deg, ``<=`` as the official.
+
+    N runs over ``ORACLE_COUNTS`` up to the particle count, plus the particle count itself."""
     res = np.asarray(resolution, np.float64)
     xy, th = pose_errors(particles_px, np.asarray(true_px)[..., None, :], res[..., None] if res.ndim else res)
     d, a = JOINT_THRESHOLD
     out = {}
-    for n in ORACLE_COUNTS:
-        m = min(n, particles_px.shape[-2])
-        out[f"best_of_{n}_le_1m"] = 100.0 * float(np.mean(np.min(xy[..., :m], -1) <= d))
-        out[f"best_of_{n}_le_1m_30deg"] = 100.0 * float(np.mean(np.any((xy[..., :m] <= d) & (th[..., :m] <= a), -1)))
+    total = particles_px.shape[-2]
+    for n in sorted({n for n in ORACLE_COUNTS if n < total} | {total}):
+        out[f"best_of_{n}_le_1m"] = 100.0 * float(np.mean(np.min(xy[..., :n], -1) <= d))
+        out[f"best_of_{n}_le_1m_30deg"] = 100.0 * float(np.mean(np.any((xy[..., :n] <= d) & (th[..., :n] <= a), -1)))
     return out
 
 

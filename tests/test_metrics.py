@@ -34,6 +34,8 @@ def test_oracle_recall_uses_first_n_particles():
     parts[0, 40, 0] = 10.0  # ... but particle 40 (in the first 64, not the first 32)
     r = metrics.oracle_recalls(parts, true, 0.02)
     assert r["best_of_8_le_1m"] == 0 and r["best_of_32_le_1m"] == 0 and r["best_of_64_le_1m"] == 100
+    few = metrics.oracle_recalls(parts[:, :20], true, 0.02)  # 20 particles: best-of-8 and best-of-20, no more
+    assert sorted(few) == ["best_of_20_le_1m", "best_of_20_le_1m_30deg", "best_of_8_le_1m", "best_of_8_le_1m_30deg"]
 
 
 def test_random_pose_chance_level():

@@ -353,7 +353,7 @@ def _cli(*args):
 
 
 def test_cli_writes_a_dataset_and_refuses_to_clobber(tmp_path):
-    out = tmp_path / "cli"
+    out = tmp_path / "runs" / "cli"  # parents are created, as for a fresh clone's runs/
     args = ["--out", str(out), "--scenes", "1", "--views-per-scene", "2", "--image-size", "32", "48",
             "--preset", "small", "--no-progress"]
     r = _cli(*args)
@@ -365,7 +365,7 @@ def test_cli_writes_a_dataset_and_refuses_to_clobber(tmp_path):
     r = _cli(*args, "--overwrite", "--seed", "4")
     assert r.returncode == 0, r.stderr
     assert (out / "scene_00000" / "poses_map.txt").read_bytes() != before
-    assert [p for p in os.listdir(tmp_path) if ".tmp-" in p] == []
+    assert [p for p in os.listdir(out.parent) if ".tmp-" in p] == []
 
 
 @pytest.mark.parametrize("args, message", [

@@ -37,7 +37,7 @@ def test_run_directory_and_metrics(trained_run):
     assert [r["step"] for r in train_recs] == [1, 2, 3, 4, 5, 6]
     assert [r["step"] for r in val_recs] == [3, 6]
     assert all(np.isfinite(r["loss"]) and r["lr"] > 0 for r in train_recs)
-    for key in ("recall_le_1m", "recall_lt_1m", "best_of_64_le_1m", "median_xy_m"):
+    for key in ("recall_le_1m", "recall_lt_1m", "best_of_16_le_1m", "median_xy_m"):
         assert key in val_recs[-1]
     assert (run / "config.json").exists() and (run / "checkpoints" / "best").is_dir()
     assert sorted(os.listdir(run / "checkpoints" / "latest")) == ["4", "6"]  # keep_checkpoints=2

@@ -180,8 +180,10 @@ def _check_out(out: str, overwrite: bool) -> None:
     if os.path.isdir(out) and os.listdir(out) and not overwrite:
         raise InputError("exists and is not empty (pass --overwrite to replace it)", out)
     parent = os.path.dirname(os.path.abspath(out))
-    if not os.path.isdir(parent):
-        raise InputError("parent folder does not exist", parent)
+    try:
+        os.makedirs(parent, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"cannot create the parent folder ({e.strerror})", parent) from None
 
 
 def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, overwrite: bool = False,
