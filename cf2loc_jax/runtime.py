@@ -57,11 +57,16 @@ def tune_allocator() -> bool:
         return False
 
 
+def merge_xla_flags(current: str, flags: tuple[str, ...] = TUNED_XLA_FLAGS) -> str:
+    """``current`` (an ``XLA_FLAGS`` value) plus those of ``flags`` that it does not set already."""
+    kept = current.split()
+    names = {f.split("=", 1)[0] for f in kept}
+    return " ".join(kept + [f for f in flags if f.split("=", 1)[0] not in names])
+
+
 def add_xla_flags(flags: tuple[str, ...] = TUNED_XLA_FLAGS) -> None:
-    """Append ``flags`` to ``XLA_FLAGS`` unless the user set the same flag already."""
-    current = os.environ.get("XLA_FLAGS", "").split()
-    names = {f.split("=", 1)[0] for f in current}
-    os.environ["XLA_FLAGS"] = " ".join(current + [f for f in flags if f.split("=", 1)[0] not in names])
+    """Append ``flags`` to ``$XLA_FLAGS`` unless the user set the same flag already."""
+    os.environ["XLA_FLAGS"] = merge_xla_flags(os.environ.get("XLA_FLAGS", ""), flags)
 
 
 def configure_cli() -> None:

@@ -63,8 +63,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
-import ctypes.util
 import functools
 import json
 import math
@@ -79,6 +77,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+
+from cf2loc_jax import runtime
 
 ROOT = Path(__file__).resolve().parents[2]
 TARGET_SAMPLER_VS_OFFICIAL = 1.0 / 3.0
@@ -428,9 +428,7 @@ def memory_worker(config_name: str) -> dict:
 def _run_worker(args: list[str], settings: str) -> dict:
     env = dict(os.environ)
     if settings == "tuned":
-        flags = env.get("XLA_FLAGS", "").split()
-        names = {f.split("=", 1)[0] for f in flags}
-        env["XLA_FLAGS"] = " ".join(flags + [f for f in runtime.TUNED_XLA_FLAGS if f.split("=", 1)[0] not in names])
+        env["XLA_FLAGS"] = runtime.merge_xla_flags(env.get("XLA_FLAGS", ""))
     with tempfile.TemporaryDirectory(prefix="cf2loc_bench_stage1_") as tmp:
         out = os.path.join(tmp, "result.json")
         cmd = [sys.executable, "-m", "cf2loc_jax.bench.stage1", "--out", out, "--settings", settings] + args
