@@ -5,16 +5,23 @@ dataset the synthetic world (:mod:`cf2loc_jax.synthetic`) writes into a temporar
 the S3D layout (PNG photos of 360x640, 0.02 m/px maps). Two worker processes, and the
 in-process loader (0 workers) as the baseline of the same run. The first batch (worker
 start-up) is timed apart; throughput is samples/s over windows of several batches, median of
-the windows.
+the windows. ``training_step`` is what the loader must keep up with: samples/s that one
+jitted stage-1 update step of ``configs/s3d.py`` (batch 8, random ViT) consumes on this machine,
+measured in a child process after the loader runs; ``loader_vs_training`` is the ratio.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
+from pathlib import Path
 
+from cf2loc_jax import runtime
 from cf2loc_jax.data import open_dataset
 from cf2loc_jax.data.config import DataConfig
 from cf2loc_jax.data.pipeline import BatchLoader
@@ -26,6 +33,7 @@ BATCH = 8
 IMAGE_HW = (360, 640)
 MAP_HW = (256, 256)
 WORKERS = 2
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _measure(ds, stage: int, workers: int, windows: int, per_window: int) -> dict:
@@ -47,6 +55,46 @@ def _measure(ds, stage: int, workers: int, windows: int, per_window: int) -> dic
             "first_batch_s": round(first, 2)}
 
 
+def training_step_rate(config_file: str = "s3d.py", batch: int = BATCH, steps: int = 3) -> dict:
+    """Samples/s of the jitted stage-1 update step of ``configs/CONFIG_FILE`` (steady state)."""
+    import jax
+
+    from cf2loc_jax import configlib, experiment, sharding, train
+
+    runtime.tune_allocator()
+    config = configlib.load(ROOT / "configs" / config_file,
+                            [f"--config.data.batch_size={batch}", "--config.model.dav2_checkpoint="])
+    model, mesh = experiment.build_model(config), sharding.make_mesh(1)
+    state, tx = train.create_state(model, config, jax.random.PRNGKey(0), 1000)
+    lr_fn = train.lr_schedule(config.optim, 1000, config.train.epochs, config.train.max_steps)
+    state = sharding.put_replicated(state, mesh)
+    step = train.jit_train_step(model, tx, config, lr_fn, mesh, state)
+    host = experiment.example_batch(config, batch)
+    host["wh"][:], host["resolution"][:], host["pose"][:] = 256, 0.02, 100  # a pose inside a 256 px map
+    device_batch = sharding.put_batch(host, mesh)
+    t0 = time.perf_counter()
+    state, logs = step(state, device_batch)
+    jax.block_until_ready(logs)
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        state, logs = step(state, device_batch)
+        jax.block_until_ready(logs)
+        times.append(time.perf_counter() - t)
+    return {"config": config_file, "batch": batch, "step_s_median": round(statistics.median(times), 3),
+            "samples_per_s": round(batch / statistics.median(times), 2), "compile_and_first_step_s": round(first, 1),
+            "steps": steps}
+
+
+def _training_step_in_child(steps: int) -> dict:
+    """:func:`training_step_rate` in a fresh process (the loader's workers are gone by then)."""
+    code = f"import json; from cf2loc_jax.bench import data; print(json.dumps(data.training_step_rate(steps={steps})))"
+    env = dict(os.environ, XLA_FLAGS=runtime.merge_xla_flags(os.environ.get("XLA_FLAGS", "")))
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def run(quick: bool) -> dict:
     scenes, frames, windows, per_window = (2, 24, 3, 4) if quick else (4, 48, 5, 8)
     with tempfile.TemporaryDirectory(prefix="cf2loc-bench-data-") as tmp:
@@ -63,6 +111,9 @@ def run(quick: bool) -> dict:
             "stage1_in_process": _measure(ds, 1, 0, windows, per_window),
             f"stage2_{WORKERS}_workers": _measure(ds, 2, WORKERS, windows, per_window),
         }
+    training = _training_step_in_child(1 if quick else 3)
+    results["training_step"] = training
+    results["loader_vs_training"] = round(results[f"stage1_{WORKERS}_workers"]["samples_per_s"] / training["samples_per_s"], 1)
     return {
         "results": results,
         "units": {"samples_per_s": "samples/s (median over windows)", "first_batch_s": "s (includes worker start-up)"},
