@@ -30,6 +30,9 @@ from cf2loc_jax.errors import ArgumentParser, InputError, cli
 from cf2loc_jax.inference import SamplerConfig, load_stage1, query_keys, stage1_localize
 
 
+WALL_BELOW = 128  # gray levels below this count as wall when checking a user's raster
+
+
 def load_floorplan(path: str, resolution: float | None, representation: str) -> tuple[np.ndarray, np.ndarray, float]:
     """``(model input source, picture background, resolution)`` for a raster or JSON floorplan.
 
@@ -52,9 +55,13 @@ def load_floorplan(path: str, resolution: float | None, representation: str) -> 
         labels = floorplan.semantic_labels(semantic)
         if not (labels == floorplan.LABEL_WALL).any():
             raise InputError("no walls found in the semantic floorplan (walls must be black)", path)
+        if not (labels == floorplan.LABEL_FREE).any():
+            raise InputError("no free space in the semantic floorplan (free space must be white)", path)
         return labels, semantic, res
-    if not (gray < 128).any():
+    if not (gray < WALL_BELOW).any():
         raise InputError("no walls found in the floorplan (walls must be dark on a light background)", path)
+    if not (gray >= WALL_BELOW).any():
+        raise InputError("no free space in the floorplan (every pixel is dark; free space must be light)", path)
     return gray, gray, res
 
 
@@ -114,7 +121,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("floorplan", help="floorplan PNG/JPEG (with --resolution) or JSON")
     p.add_argument("--checkpoint", required=True, help="run directory (from train or convert)")
     p.add_argument("--resolution", type=float, help="metres per floorplan pixel (rasters)")
-    p.add_argument("--out", help="picture to write (default: IMAGE stem + _localized.png next to it)")
+    p.add_argument("--out", help="picture to write (default: IMAGE stem + _localized.png in the current folder)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--map-frame", choices=MAP_FRAMES, default="dataset",
                    help="dataset: stored like the benchmarks' maps; top-down: a plan drawn as seen from above")
@@ -128,7 +135,7 @@ def main(argv: list[str] | None = None) -> None:
     result = localize(args.image, args.floorplan, args.checkpoint, args.resolution, args.seed, tuple(rest),
                       args.map_frame)
     background, photo, particles, modes, pose = result.pop("_picture")
-    out = args.out or os.path.splitext(args.image)[0] + "_localized.png"
+    out = args.out or os.path.splitext(os.path.basename(args.image))[0] + "_localized.png"  # never into a dataset
     picture = viz.draw_localization(background, result["resolution"], particles=particles, modes=modes, pose=pose,
                                     true_pose=np.asarray(args.true_pose) if args.true_pose else None, photo=photo)
     viz.write_png(out, picture)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 
 import numpy as np
@@ -44,7 +45,7 @@ def test_evaluate_writes_predictions_and_tables(trained_run, tiny_dataset, tmp_p
     assert (tmp_path / "ev" / "results.md").read_text().startswith("# ")
 
 
-def test_localize_prints_pose_and_writes_picture(trained_run, tiny_dataset, tmp_path, capsys):
+def test_localize_prints_pose_and_writes_picture(trained_run, tiny_dataset, tmp_path, capsys, monkeypatch):
     run, _, _ = trained_run
     scene = yaml.safe_load((tiny_dataset / "split.yaml").read_text())["test"][0]
     out = tmp_path / "pic.png"
@@ -55,10 +56,15 @@ def test_localize_prints_pose_and_writes_picture(trained_run, tiny_dataset, tmp_
     assert p["x_m"] == pytest.approx(p["x_px"] * 0.02) and 0 <= p["theta_deg"] < 360
     assert len(result["particles_px"]) == 16 and result["hypotheses"][0]["valid"]
     assert out.stat().st_size > 1000
-    # The same photo on the scene's vector floorplan (scene.json) gives a pose too.
+    # The same photo on the scene's vector floorplan (scene.json) gives a pose too; without --out the
+    # picture goes to the current folder, not into the dataset beside the photo.
+    monkeypatch.chdir(tmp_path)
+    images = sorted(os.listdir(tiny_dataset / scene / "imgs"))
     localize.main([str(tiny_dataset / scene / "imgs" / "000.png"), str(tiny_dataset / scene / "scene.json"),
-                   "--checkpoint", str(run), "--out", str(tmp_path / "pic2.png")])
-    assert "pose" in json.loads(capsys.readouterr().out)
+                   "--checkpoint", str(run)])
+    result = json.loads(capsys.readouterr().out)
+    assert "pose" in result and result["picture"] == "000_localized.png" and (tmp_path / "000_localized.png").exists()
+    assert sorted(os.listdir(tiny_dataset / scene / "imgs")) == images
 
 
 def test_bad_input_is_one_line_and_exit_2(trained_run, tiny_dataset, tmp_path, capsys):
@@ -71,10 +77,12 @@ def test_bad_input_is_one_line_and_exit_2(trained_run, tiny_dataset, tmp_path, c
     import cv2
 
     cv2.imwrite(str(blank), np.full((50, 60), 255, np.uint8))
+    cv2.imwrite(str(tmp_path / "black.png"), np.zeros((50, 60), np.uint8))
     cases = [
         (localize.main, [str(tmp_path / "broken.png"), fmap, "--checkpoint", str(run), "--resolution", "0.02"], "broken.png"),
         (localize.main, [img, fmap, "--checkpoint", str(run)], "--resolution"),
         (localize.main, [img, str(blank), "--checkpoint", str(run), "--resolution", "0.02"], "no walls"),
+        (localize.main, [img, str(tmp_path / "black.png"), "--checkpoint", str(run), "--resolution", "0.02"], "no free space"),
         (localize.main, [img, fmap, "--checkpoint", str(tmp_path), "--resolution", "0.02"], "config.json"),
         (localize.main, [img, fmap, "--checkpoint", str(run), "--resolution", "0.02",
                          "--config.model.feature_dim=64"], "fixed by the checkpoint"),
