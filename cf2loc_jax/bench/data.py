@@ -88,7 +88,7 @@ def training_step_rate(config_file: str = "s3d.py", batch: int = BATCH, steps: i
 
 
 def _training_step_in_child(steps: int) -> dict:
-    """:func:`training_step_rate` in a fresh process (the loader's workers are gone by then)."""
+    """:func:`training_step_rate` in a fresh process: the tuned XLA flags apply only before JAX starts."""
     code = f"import json; from cf2loc_jax.bench import data; print(json.dumps(data.training_step_rate(steps={steps})))"
     env = dict(os.environ, XLA_FLAGS=runtime.merge_xla_flags(os.environ.get("XLA_FLAGS", "")))
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, check=True, capture_output=True, text=True)
