@@ -12,6 +12,16 @@ from cf2loc_jax import bench
 from cf2loc_jax.errors import ArgumentParser, InputError, cli
 
 
+def _module(area: str):
+    """``cf2loc_jax.bench.AREA``, or None if there is no such module."""
+    try:
+        return importlib.import_module(f"cf2loc_jax.bench.{area}")
+    except ModuleNotFoundError as e:
+        if e.name == f"cf2loc_jax.bench.{area}":
+            return None
+        raise
+
+
 def _get(tree: dict, path: str):
     for key in path.split("/"):
         if not isinstance(tree, dict) or key not in tree:
@@ -20,33 +30,11 @@ def _get(tree: dict, path: str):
     return tree
 
 
-# (area, what, path to the number in that area's results, unit, target)
-HEADLINE = (
-    ("synthetic", "generator at 360x640, all cores", "full_size_all_cores/images_per_s_median", "images/s", ">= 20"),
-    ("synthetic", "generator at the quickstart size", "quickstart_size_all_cores/images_per_s_median", "images/s", ""),
-    ("data", "stage-1 loader, batch 8, 360x640, 2 workers", "results/stage1_2_workers/samples_per_s", "samples/s", ""),
-    ("data", "official-size training step (s3d.py, batch 8)", "results/training_step/samples_per_s", "samples/s", ""),
-    ("data", "loader / training step", "results/loader_vs_training", "x", "well above 1"),
-    ("kde", "top-k pick, 64 particles", "results/top_k_batch1_median_ms", "ms", ""),
-    ("kde", "mean-shift + NMS, 64 particles", "results/mean_shift_batch1_median_ms", "ms", ""),
-    ("stage1", "backbone, ours (official-size)", "results/official_size/pieces/backbone/median_ms", "ms", ""),
-    ("stage1", "backbone, official PyTorch", "results/official_size/official/backbone/median_ms", "ms", ""),
-    ("stage1", "map encoder, ours", "results/official_size/pieces/map_encoder/median_ms", "ms", ""),
-    ("stage1", "map encoder, official PyTorch", "results/official_size/official/map_encoder/median_ms", "ms", ""),
-    ("stage1", "10-step sampler, ours", "results/official_size/pieces/sampler/median_ms", "ms", ""),
-    ("stage1", "10-step sampler, official PyTorch", "results/official_size/official/sampler/median_ms", "ms", ""),
-    ("stage1", "sampler ours / official", "results/targets/sampler_vs_official/value", "x", "<= 0.333"),
-    ("stage1", "end to end, ours", "results/official_size/pieces/end_to_end/median_ms", "ms", ""),
-    ("stage1", "end to end, official PyTorch", "results/official_size/official/end_to_end/median_ms", "ms", ""),
-    ("stage1", "FLOP bound (84 GFLOP at the measured matmul rate)", "results/official_size/flop_bound_ms", "ms", ""),
-    ("stage1", "end to end / FLOP bound", "results/targets/end_to_end_vs_flop_bound/value", "x", "<= 1.3"),
-    ("stage1", "end to end, synthetic config", "results/synthetic/pieces/end_to_end/median_ms", "ms", ""),
-)
-
-
 def _headline(results: dict) -> list[str]:
-    rows = [(area, what, _get(results["areas"].get(area, {}), path), unit, target)
-            for area, what, path, unit, target in HEADLINE]
+    """The summary table: each area module's ``HEADLINE`` rows ``(what, path, unit, target)``."""
+    rows = [(area, what, _get(results["areas"][area], path), unit, target)
+            for area in bench.AREAS if area in results["areas"]
+            for what, path, unit, target in getattr(_module(area), "HEADLINE", ())]
     rows = [r for r in rows if isinstance(r[2], (int, float))]
     if not rows:
         return []
@@ -79,13 +67,10 @@ def main(argv: list[str] | None = None) -> None:
             results = json.load(f)
     results.update(date=datetime.datetime.now().isoformat(timespec="seconds"), quick=args.quick, machine=bench.machine())
     for area in areas:
-        try:
-            module = importlib.import_module(f"cf2loc_jax.bench.{area}")
-        except ModuleNotFoundError as e:
-            if e.name == f"cf2loc_jax.bench.{area}":
-                print(f"[bench] {area}: no benchmark module yet, skipped")
-                continue
-            raise
+        module = _module(area)
+        if module is None:
+            print(f"[bench] {area}: no benchmark module yet, skipped")
+            continue
         print(f"[bench] {area} ...", flush=True)
         try:
             results["areas"][area] = module.run(quick=args.quick)

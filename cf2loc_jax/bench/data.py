@@ -36,6 +36,14 @@ WORKERS = 2
 ROOT = Path(__file__).resolve().parents[2]
 
 
+# Rows of the summary table in RESULTS.md: (what, path in this area's results, unit, target).
+HEADLINE = (
+    ("stage-1 loader, batch 8, 360x640, 2 workers", "results/stage1_2_workers/samples_per_s", "samples/s", ""),
+    ("official-size training step (s3d.py, batch 8)", "results/training_step/samples_per_s", "samples/s", ""),
+    ("loader / training step", "results/loader_vs_training", "x", "well above 1"),
+)
+
+
 def _measure(ds, stage: int, workers: int, windows: int, per_window: int) -> dict:
     """Steady-state throughput: samples/s over ``windows`` runs of ``per_window`` batches after
     the first batch; the median window is quoted (single gaps mislead with prefetching)."""

@@ -20,6 +20,13 @@ NUM_PARTICLES = 64
 RESOLUTION = 0.02  # m/px (S3D)
 
 
+# Rows of the summary table in RESULTS.md: (what, path in this area's results, unit, target).
+HEADLINE = (
+    ("top-k pick, 64 particles", "results/top_k_batch1_median_ms", "ms", ""),
+    ("mean-shift + NMS, 64 particles", "results/mean_shift_batch1_median_ms", "ms", ""),
+)
+
+
 def _particles(batch: int, seed: int = 0) -> np.ndarray:
     """Three clusters plus uniform outliers on a 10 m x 10 m map: a typical stage-1 output."""
     rng = np.random.default_rng(seed)

@@ -88,6 +88,23 @@ SEED = 0
 SETTINGS = ("tuned", "default")  # tuned: runtime.tune_allocator() + runtime.TUNED_XLA_FLAGS; default: neither
 
 
+# Rows of the summary table in RESULTS.md: (what, path in this area's results, unit, target).
+HEADLINE = (
+    ("backbone, ours (official-size)", "results/official_size/pieces/backbone/median_ms", "ms", ""),
+    ("backbone, official PyTorch", "results/official_size/official/backbone/median_ms", "ms", ""),
+    ("map encoder, ours", "results/official_size/pieces/map_encoder/median_ms", "ms", ""),
+    ("map encoder, official PyTorch", "results/official_size/official/map_encoder/median_ms", "ms", ""),
+    ("10-step sampler, ours", "results/official_size/pieces/sampler/median_ms", "ms", ""),
+    ("10-step sampler, official PyTorch", "results/official_size/official/sampler/median_ms", "ms", ""),
+    ("sampler ours / official", "results/targets/sampler_vs_official/value", "x", "<= 0.333"),
+    ("end to end, ours", "results/official_size/pieces/end_to_end/median_ms", "ms", ""),
+    ("end to end, official PyTorch", "results/official_size/official/end_to_end/median_ms", "ms", ""),
+    ("FLOP bound (84 GFLOP at the measured matmul rate)", "results/official_size/flop_bound_ms", "ms", ""),
+    ("end to end / FLOP bound", "results/targets/end_to_end_vs_flop_bound/value", "x", "<= 1.3"),
+    ("end to end, synthetic config", "results/synthetic/pieces/end_to_end/median_ms", "ms", ""),
+)
+
+
 def _peak_rss_mb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
 

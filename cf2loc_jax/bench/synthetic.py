@@ -27,6 +27,13 @@ FULL_SIZE = (360, 640)
 QUICKSTART_SIZE = (180, 320)
 
 
+# Rows of the summary table in RESULTS.md: (what, path in this area's results, unit, target).
+HEADLINE = (
+    ("generator at 360x640, all cores", "full_size_all_cores/images_per_s_median", "images/s", ">= 20"),
+    ("generator at the quickstart size", "quickstart_size_all_cores/images_per_s_median", "images/s", ""),
+)
+
+
 def _throughput(size, scenes, views, workers, preset, repeats) -> dict:
     spec = DatasetSpec(scenes=scenes, views_per_scene=views, seed=0, camera=Camera(*size), house=PRESETS[preset])
     rates, cpu_ms = [], []
