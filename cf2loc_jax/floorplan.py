@@ -657,15 +657,17 @@ def _crop(map_img, pose_px, resolution, size_m, out_size, nearest, border_value,
     x, y, theta = (float(v) for v in np.asarray(pose_px, dtype=np.float64).reshape(-1)[:3])
     c = crop_side_px(resolution, size_m)
     angle = math.degrees(theta) + 90.0 if oriented else 0.0
-    # The official code pads the map by c px first; with a constant border of the same value
-    # the warp reads identical numbers, so the pad is folded into the affine map.
-    m = cv2.getRotationMatrix2D((x, y), angle, 1.0)
-    m[0, 2] += c / 2.0 - x
-    m[1, 2] += c / 2.0 - y
-    interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    # As the official code: pad by c px, rotate about the padded centre (folding the pad into
+    # the affine map changes OpenCV's float rounding by a grey level in a few pixels).
     n_ch = 1 if img.ndim == 2 else img.shape[2]
     border = (float(border_value),) * min(n_ch, 4)
-    out = cv2.warpAffine(img, m, (c, c), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+    padded = cv2.copyMakeBorder(img, c, c, c, c, cv2.BORDER_CONSTANT, value=border)
+    centre = (x + c, y + c)
+    m = cv2.getRotationMatrix2D(centre, angle, 1.0)
+    m[0, 2] += c / 2.0 - centre[0]
+    m[1, 2] += c / 2.0 - centre[1]
+    interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    out = cv2.warpAffine(padded, m, (c, c), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
     if img.ndim == 3 and out.ndim == 2:
         out = out[..., None]
     if c != out_size:

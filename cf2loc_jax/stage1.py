@@ -4,6 +4,7 @@ One Flax module with separate entry points, each usable through ``apply(..., met
 
 - :meth:`Stage1Model.encode`: image + floorplan -> :class:`Encoding` (map tokens and their
   coordinates, image tokens, global image descriptor); run once per query.
+- :meth:`Stage1Model.encode_image`: the image tokens alone (what the stage-2 refiner reads).
 - :meth:`Stage1Model.context`: an :class:`Encoding` + map size and resolution -> :class:`Context`
   holding the per-block map keys/values, computed once and reused by every sampler step.
 - :meth:`Stage1Model.denoise`: ``(state [B, P, 4], t [B, P], context) -> eps [B, P, 4]``.
@@ -203,6 +204,11 @@ class Stage1Model(nn.Module):
     def backbone_features(self, image: jax.Array) -> jax.Array:
         """The image backbone's feature grid ``[B, h, w, C]`` (for tests and benchmarks)."""
         return self.image_encoder.backbone_features(image)
+
+    def encode_image(self, image: jax.Array) -> jax.Array:
+        """Image tokens ``[B, T, d]`` alone (eval mode): what the refiner reads from stage 1."""
+        chex.assert_rank(image, 4)
+        return self.image_encoder(image, False)[0]
 
     def encode(self, image: jax.Array, floorplan: jax.Array, train: bool = False) -> Encoding:
         """``image [B, H, W, 3]`` (normalised), ``floorplan [B, h, w, C]`` -> :class:`Encoding`."""

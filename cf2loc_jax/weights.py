@@ -25,6 +25,7 @@ import numpy as np
 
 from cf2loc_jax.errors import InputError
 from cf2loc_jax.encoders.vit import DinoViT, ViTConfig
+from cf2loc_jax.refiner import DenseRefiner, RefinerConfig
 from cf2loc_jax.stage1 import Stage1Config, Stage1Model
 
 SCHEDULE_BUFFERS = ("betas", "alpha_cumprod", "sqrt_alpha_cumprod", "sqrt_one_minus_alpha_cumprod")
@@ -129,24 +130,30 @@ def _resnet_entries(prefix: str, path: Path, context_blocks: int) -> list[Entry]
     return out
 
 
+def image_branch_entries(prefix: str, config: Stage1Config) -> list[Entry]:
+    """The image branch (``{prefix}image_encoder.*``, ``image_norm``, ``image_mixer``; official
+    stage 1 and the refiner's copy) -> our :class:`ImageEncoder` at ``image_encoder``."""
+    img = ("image_encoder",)
+    out = vit_entries(prefix + "image_encoder.backbone.", img + ("backbone",), config.vit)
+    out += _linear(prefix + "image_encoder.proj", img + ("proj",), layout="conv1x1")
+    out += _mlp(prefix + "image_encoder.pos_mlp", img + ("pos_mlp",))
+    out += _norm(prefix + "image_norm", img + ("image_norm",))
+    for i in range(config.image_layers):
+        k, q = f"{prefix}image_mixer.layers.{i}.", img + (f"mixer_layers_{i}",)
+        out += _mha(k + "self_attn", q + ("self_attn",))
+        out += _linear(k + "linear1", q + ("linear1",)) + _linear(k + "linear2", q + ("linear2",))
+        out += _norm(k + "norm1", q + ("norm1",)) + _norm(k + "norm2", q + ("norm2",))
+    return out + _norm(prefix + "image_mixer.norm", img + ("mixer_norm",))
+
+
 def stage1_entries(config: Stage1Config) -> list[Entry]:
     """Every official stage-1 parameter/statistic key and its place in :class:`Stage1Model`."""
     if config.image_backbone != "dinov2_vits14":
         raise InputError(
             f"official stage-1 weights hold a DINOv2 backbone; this config uses {config.image_backbone!r}"
         )
-    ce, img, mp = "condition_encoder.", ("image_encoder",), ("map_encoder",)
-    out = vit_entries(STAGE1_BACKBONE, img + ("backbone",), config.vit)
-    out += _linear(ce + "image_encoder.proj", img + ("proj",), layout="conv1x1")
-    out += _mlp(ce + "image_encoder.pos_mlp", img + ("pos_mlp",))
-    out += _norm(ce + "image_norm", img + ("image_norm",))
-    for i in range(config.image_layers):
-        k, q = f"{ce}image_mixer.layers.{i}.", img + (f"mixer_layers_{i}",)
-        out += _mha(k + "self_attn", q + ("self_attn",))
-        out += _linear(k + "linear1", q + ("linear1",)) + _linear(k + "linear2", q + ("linear2",))
-        out += _norm(k + "norm1", q + ("norm1",)) + _norm(k + "norm2", q + ("norm2",))
-    out += _norm(ce + "image_mixer.norm", img + ("mixer_norm",))
-
+    ce, mp = "condition_encoder.", ("map_encoder",)
+    out = image_branch_entries(ce, config)
     out += _resnet_entries(ce + "map_encoder.", mp + ("floorplan",), config.map_context_blocks)
     out += _linear(ce + "map_projection", mp + ("projection",), bias=False, layout="conv1x1")
     out += _mlp(ce + "map_pos_mlp", mp + ("pos_mlp",))
@@ -172,6 +179,65 @@ def stage1_entries(config: Stage1Config) -> list[Entry]:
     out += _linear("denoiser.output.1", dn + ("output_mlp", "fc1"))
     out += _linear("denoiser.output.3", dn + ("output_mlp", "fc2"))
     return out
+
+
+REFINER = "refiner."
+# Keys of the official refiner the dense forward never reads (inherited from its
+# query-regression parent class), plus the backbone's mask token.
+REFINER_UNUSED = tuple(REFINER + k + "." for k in (
+    "image_attn", "image_attn_norm", "map_attn", "map_attn_norm", "ffn", "ffn_norm", "delta_head", "score_head",
+)) + (REFINER + "query_token", REFINER + "image_encoder.backbone.mask_token")
+
+
+def _head(key: str, path: Path) -> list[Entry]:
+    """``Sequential(LayerNorm, Linear, GELU, Linear)`` -> our refiner ``Head``."""
+    return _norm(f"{key}.0", path + ("norm",)) + _linear(f"{key}.1", path + ("fc1",)) + _linear(f"{key}.3", path + ("fc2",))
+
+
+def refiner_entries(config: RefinerConfig) -> list[Entry]:
+    """Every official dense-refiner key (``refiner.*``) and its place in :class:`DenseRefiner`;
+    the image-branch copy only with ``config.own_image_branch``."""
+    r = REFINER
+    out = image_branch_entries(r, config.image) if config.own_image_branch else []
+    out += _resnet_entries(r + "local_map_encoder.", ("local_map_encoder",), config.map_context_blocks)
+    out += _mlp(r + "map_pos_mlp", ("map_pos_mlp",)) + _norm(r + "map_norm", ("map_norm",))
+    out += _mlp(r + "pose_mlp", ("pose_mlp",))
+    out += _linear(r + "image_global_projection", ("image_global_projection",))
+    out += _mha(r + "dense_image_attn", ("dense_image_attn",))
+    out += _norm(r + "dense_image_attn_norm", ("dense_image_attn_norm",))
+    out += _mlp(r + "dense_ffn", ("dense_ffn",), second=3) + _norm(r + "dense_ffn_norm", ("dense_ffn_norm",))
+    for name in ("heatmap_head", "theta_head", "dense_score_head"):
+        out += _head(r + name, (name,))
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def refiner_variable_shapes(config: RefinerConfig) -> dict[str, Any]:
+    """Shapes of :class:`DenseRefiner`'s ``params`` and ``batch_stats`` (no computation)."""
+    model = DenseRefiner(config)
+    s, d = config.crop_out_size, config.feature_dim
+    args = (jnp.zeros((1, s, s, config.map_channels)), jnp.zeros((1, 3)), jnp.ones((1, 2)), jnp.zeros((1, 2, d)))
+    shapes = jax.eval_shape(model.init, jax.random.key(0), *args)
+    if config.own_image_branch:  # init does not reach the image branch: add its shapes
+        p = config.image.vit.patch_size
+        img = jax.eval_shape(
+            lambda k: model.init(k, jnp.zeros((1, p, p, 3)), method=DenseRefiner.encode_image), jax.random.key(0)
+        )
+        shapes = {**shapes, "params": {**shapes["params"], **img["params"]}}
+    return shapes
+
+
+def convert_refiner(state_dict: Mapping[str, Any], config: RefinerConfig) -> Converted:
+    """An official dense-refiner ``state_dict`` (keys ``refiner.*``) -> :class:`DenseRefiner` variables.
+
+    Set aside: :data:`REFINER_UNUSED` and ``num_batches_tracked``. Without
+    ``config.own_image_branch`` the image-branch copy is set aside too (the caller has checked
+    that it equals stage 1's)."""
+    unused = REFINER_UNUSED
+    if not config.own_image_branch:
+        unused = unused + tuple(REFINER + k for k in ("image_encoder.", "image_norm.", "image_mixer."))
+    return convert(state_dict, refiner_entries(config), refiner_variable_shapes(config),
+                   ignore=(unused, (".num_batches_tracked",)))
 
 
 @functools.lru_cache(maxsize=8)
