@@ -1,11 +1,16 @@
 """Evaluate a checkpoint on a split: ``python -m cf2loc_jax.evaluate --checkpoint DIR [--split test]``.
 
 Single-frame protocol (REFERENCE.md §4): every query image is localized on its own floorplan.
-Reports recall at 0.1 / 0.5 / 1 m and 1 m + 30 deg under both conventions (``<``: F3Loc,
-SemRayLoc; ``<=``: official CF2Loc), mean/median errors, best-of-N oracle recalls and the
-chance level (a uniformly random pose in the free space around the true poses). Writes
-``predictions.jsonl`` (one line per query: scene, frame, predicted and true pose in pixels and
-metres, errors, the stage-1 modes), ``summary.json`` and ``results.md`` to ``--out``.
+A refiner run (``train`` with a ``configs/*_refiner.py``, or ``convert --refiner``) is evaluated
+coarse to fine, as the official ``eval_pose_local_refiner.py``: stage 1, the refiner on OpenCV
+crops around the ``modes.k`` candidates, the best-scored refined pose; ``--coarse`` stops
+after stage 1. Reports coarse and refined recall side by side at 0.1 / 0.5 / 1 m and
+1 m + 30 deg under both conventions (``<``: F3Loc, SemRayLoc; ``<=``: official CF2Loc),
+mean/median errors, best-of-N oracle recalls and the chance level (a uniformly random pose in
+the free space around the true poses). Writes ``predictions.jsonl`` (one line per query:
+scene, frame, predicted and true pose in pixels and metres, errors, the stage-1 modes, the
+refined candidates with their scores, per-stage latency), ``summary.json`` and ``results.md``
+to ``--out``.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import functools
 import json
 import math
 import os
+import time
 from typing import Any, Iterator
 
 import cv2
@@ -24,23 +30,37 @@ import numpy as np
 from tqdm import tqdm
 
 from cf2loc_jax import experiment, metrics, runtime, sharding
+from cf2loc_jax.data.config import DataConfig
 from cf2loc_jax.data.layouts import FrameDataset
-from cf2loc_jax.data.pipeline import stage1_loader
+from cf2loc_jax.data.pipeline import stage1_loader, stage2_loader
+from cf2loc_jax.data.transforms import refiner_crop, refiner_source
 from cf2loc_jax.errors import ArgumentParser, cli
-from cf2loc_jax.inference import SamplerConfig, load_stage1, query_keys, stage1_localize
+from cf2loc_jax.inference import SamplerConfig, load_run, query_keys, refine, stage1_localize
+from cf2loc_jax.refiner import DenseRefiner
+from cf2loc_jax.stage1 import Stage1Model
 
 
 @dataclasses.dataclass
 class Predictions:
-    """Stage-1 results of a split, in dataset order."""
+    """Results of a split, in dataset order; the refined fields only for a two-stage run."""
 
     frame_ids: np.ndarray  # [N]
-    pose: np.ndarray  # [N, 3] px
+    pose: np.ndarray  # [N, 3] px: the stage-1 (coarse) pose
     true: np.ndarray  # [N, 3] px
     resolution: np.ndarray  # [N]
     particles: np.ndarray  # [N, P, 3] px
-    modes: np.ndarray  # [N, K, 3] px
+    modes: np.ndarray  # [N, K, 3] px: the refiner's candidates
     mode_density: np.ndarray  # [N, K]
+    mode_valid: np.ndarray  # [N, K]
+    stage1_ms: np.ndarray  # [N] per-query share of its batch's stage-1 time
+    refined: np.ndarray | None = None  # [N, K, 3] px
+    score: np.ndarray | None = None  # [N, K] refiner score logits
+    final: np.ndarray | None = None  # [N, 3] px: the best-scored refined pose
+    stage2_ms: np.ndarray | None = None  # [N] crops + refiner
+
+    @property
+    def two_stage(self) -> bool:
+        return self.final is not None
 
 
 @functools.lru_cache(maxsize=8)
@@ -49,17 +69,53 @@ def localize_fn(model, sampler: SamplerConfig, mesh):
     return jax.jit(functools.partial(stage1_localize, model, sampler=sampler), out_shardings=sharding.replicated(mesh))
 
 
+@functools.lru_cache(maxsize=8)
+def refine_fn(model: DenseRefiner, mesh):
+    """The jitted refiner over given crops (image tokens from stage 1, or its own branch)."""
+
+    def fn(variables, image, local_maps, candidates, valid, wh, resolution, tokens):
+        if model.config.own_image_branch:
+            tokens = model.apply(variables, image, method=DenseRefiner.encode_image)
+        return refine(model, variables, local_maps, candidates, valid, wh, resolution, tokens)
+
+    return jax.jit(fn, out_shardings=sharding.replicated(mesh))
+
+
+@dataclasses.dataclass
+class RefinerStage:
+    """The second stage of a two-stage evaluation."""
+
+    model: DenseRefiner
+    variables: Any
+    data: DataConfig  # the refiner run's data config (its crops)
+
+
+def _crops(dataset: FrameDataset, frame_ids: np.ndarray, candidates: np.ndarray, cfg: DataConfig) -> np.ndarray:
+    """OpenCV crops ``[n, K, S, S, C]`` of each query's scene around its candidates (official)."""
+    out = []
+    for fid, cands in zip(frame_ids, candidates):
+        s = dataset.locate(int(fid))[0]
+        src = refiner_source(dataset, s, cfg.refiner_representation)
+        out.append(np.stack([refiner_crop(src, c, dataset.scenes[s].resolution, cfg) for c in cands]))
+    return np.stack(out)
+
+
 def run_stage1(model, variables, config: ml_collections.ConfigDict, dataset: FrameDataset, mesh,
                batch_size: int, seed: int, max_queries: int = 0, progress: bool = True,
-               frames: np.ndarray | None = None) -> Predictions:
-    """Localize every frame of ``dataset`` (or of ``frames``; at most the first ``max_queries``)
-    with one jitted function."""
+               frames: np.ndarray | None = None, stage2: RefinerStage | None = None) -> Predictions:
+    """Localize every frame of ``dataset`` (or of ``frames``; at most the first ``max_queries``):
+    stage 1 in one jitted function per batch, then (with ``stage2``) host crops and the jitted
+    refiner on the same image tokens."""
     n_dev = mesh.shape[sharding.DATA_AXIS]
     batch_size = int(math.ceil(batch_size / n_dev) * n_dev)
     data_cfg = dataclasses.replace(experiment.data_config(config), batch_size=batch_size)
     fn = localize_fn(model, SamplerConfig.from_config(config), mesh)
     variables = sharding.put_replicated(variables, mesh)
-    out: dict[str, list] = {f.name: [] for f in dataclasses.fields(Predictions)}
+    if stage2 is not None:
+        fine_fn = refine_fn(stage2.model, mesh)
+        fine_vars = sharding.put_replicated(stage2.variables, mesh)
+    keep = [f.name for f in dataclasses.fields(Predictions) if stage2 is not None or f.default is dataclasses.MISSING]
+    out: dict[str, list] = {k: [] for k in keep}
     n_frames = len(dataset) if frames is None else len(frames)
     total = n_frames if not max_queries else min(max_queries, n_frames)
     bar = tqdm(total=total, desc=f"localize {dataset.split}", unit="query", dynamic_ncols=True, disable=not progress)
@@ -72,18 +128,64 @@ def run_stage1(model, variables, config: ml_collections.ConfigDict, dataset: Fra
             n = min(n, total - done)
             keys = query_keys(seed, padded["frame_id"])
             dev = sharding.put_batch({**padded, "keys": keys}, mesh)
+            t0 = time.perf_counter()
             res = jax.device_get(fn(variables, dev["image"], dev["floorplan"], dev["wh"], dev["resolution"], dev["keys"]))
-            out["frame_ids"].append(batch["frame_id"][:n])
-            out["pose"].append(res.pose[:n])
-            out["true"].append(batch["pose"][:n])
-            out["resolution"].append(batch["resolution"][:n])
-            out["particles"].append(res.particles[:n])
-            out["modes"].append(res.modes[:n])
-            out["mode_density"].append(res.mode_density[:n])
+            t1 = time.perf_counter()
+            row = dict(frame_ids=batch["frame_id"], pose=res.pose, true=batch["pose"], resolution=batch["resolution"],
+                       particles=res.particles, modes=res.modes, mode_density=res.mode_density,
+                       mode_valid=res.mode_valid, stage1_ms=np.full(batch_size, 1e3 * (t1 - t0) / batch_size))
+            if stage2 is not None:
+                local = _crops(dataset, padded["frame_id"], res.modes, stage2.data)
+                fine = jax.device_get(fine_fn(fine_vars, dev["image"], sharding.put_batch(local, mesh), res.modes,
+                                              res.mode_valid, dev["wh"], dev["resolution"], res.image_tokens))
+                row.update(refined=fine.refined, score=fine.score, final=fine.pose,
+                           stage2_ms=np.full(batch_size, 1e3 * (time.perf_counter() - t1) / batch_size))
+            for k in keep:
+                out[k].append(np.asarray(row[k])[:n])
             done += n
             bar.update(n)
     bar.close()
     return Predictions(**{k: np.concatenate(v) for k, v in out.items()})
+
+
+def run_refiner_on_jitter(model: DenseRefiner, variables, stage1: Stage1Model, stage1_vars,
+                          config: ml_collections.ConfigDict, dataset: FrameDataset, mesh, batch_size: int,
+                          max_queries: int = 0, frames: np.ndarray | None = None) -> dict[str, tuple]:
+    """The refiner on the fixed jittered candidates of a split (stage-2 validation, as the
+    official ``validation_step``): ``{"refined" | "candidate": (poses, true, resolution)}``."""
+    n_dev = mesh.shape[sharding.DATA_AXIS]
+    batch_size = int(math.ceil(batch_size / n_dev) * n_dev)
+    data_cfg = experiment.data_config(config, batch_size)
+    fine_fn = refine_fn(model, mesh)
+    tokens_fn = _tokens_fn(stage1, mesh)
+    variables, stage1_vars = sharding.put_replicated((variables, stage1_vars), mesh)
+    out: dict[str, list] = {"refined": [], "candidate": [], "true": [], "res": []}
+    n_frames = len(dataset) if frames is None else len(frames)
+    total = n_frames if not max_queries else min(max_queries, n_frames)
+    done = 0
+    with stage2_loader(dataset, data_cfg, training=False, frames=frames) as loader:
+        for batch in loader:
+            if done >= total:
+                break
+            padded, n = sharding.pad_rows(batch, batch_size)
+            n = min(n, total - done)
+            dev = sharding.put_batch(padded, mesh)
+            tokens = None if model.config.own_image_branch else tokens_fn(stage1_vars, dev["image"])
+            fine = jax.device_get(fine_fn(variables, dev["image"], dev["local_map"][:, None], dev["candidate"][:, None],
+                                          np.ones((batch_size, 1), bool), dev["wh"], dev["resolution"], tokens))
+            out["refined"].append(fine.pose[:n])
+            out["candidate"].append(batch["candidate"][:n])
+            out["true"].append(batch["pose"][:n])
+            out["res"].append(batch["resolution"][:n])
+            done += n
+    cat = {k: np.concatenate(v) for k, v in out.items()}
+    return {name: (cat[name], cat["true"], cat["res"]) for name in ("refined", "candidate")}
+
+
+@functools.lru_cache(maxsize=8)
+def _tokens_fn(stage1: Stage1Model, mesh):
+    return jax.jit(lambda v, image: stage1.apply(v, image, method=Stage1Model.encode_image),
+                   out_shardings=sharding.replicated(mesh))
 
 
 def chance_level(dataset: FrameDataset, frame_ids: np.ndarray, seed: int = 0) -> dict[str, float]:
@@ -107,40 +209,72 @@ def chance_level(dataset: FrameDataset, frame_ids: np.ndarray, seed: int = 0) ->
             "recall_le_1m_30deg": 100.0 * float(np.mean(np.concatenate(hit30)))}
 
 
+def _px(q) -> list[float]:
+    return [float(v) for v in q]
+
+
 def prediction_records(dataset: FrameDataset, p: Predictions) -> Iterator[dict]:
-    xy, th = metrics.pose_errors(p.pose, p.true, p.resolution)
+    final = p.final if p.two_stage else p.pose
+    xy, th = metrics.pose_errors(final, p.true, p.resolution)
+    cxy, cth = metrics.pose_errors(p.pose, p.true, p.resolution)
     for i in range(len(p.frame_ids)):
         s, f = dataset.locate(int(p.frame_ids[i]))
         res = float(p.resolution[i])
         to_m = lambda q: [float(q[0]) * res, float(q[1]) * res, float(q[2])]  # noqa: E731
-        yield {
+        rec = {
             "scene": dataset.scenes[s].name, "frame": f, "frame_id": int(p.frame_ids[i]), "resolution": res,
-            "pred_px": [float(v) for v in p.pose[i]], "pred_m": to_m(p.pose[i]),
-            "true_px": [float(v) for v in p.true[i]], "true_m": to_m(p.true[i]),
+            "pred_px": _px(final[i]), "pred_m": to_m(final[i]),
+            "true_px": _px(p.true[i]), "true_m": to_m(p.true[i]),
             "xy_error_m": float(xy[i]), "theta_error_deg": float(th[i]),
-            "modes_px": [[float(v) for v in m] for m in p.modes[i]],
+            "coarse_px": _px(p.pose[i]), "coarse_xy_error_m": float(cxy[i]), "coarse_theta_error_deg": float(cth[i]),
+            "modes_px": [_px(m) for m in p.modes[i]],
             "mode_density": [float(v) for v in p.mode_density[i]],
+            "stage1_ms": float(p.stage1_ms[i]),
         }
+        if p.two_stage:
+            rec.update(refined_px=[_px(m) for m in p.refined[i]], refined_score=[float(v) for v in p.score[i]],
+                       stage2_ms=float(p.stage2_ms[i]))
+        yield rec
 
 
 def summarize(dataset: FrameDataset, p: Predictions, seed: int = 0) -> dict[str, Any]:
     xy, th = metrics.pose_errors(p.pose, p.true, p.resolution)
     stage1 = metrics.summary(xy, th)
     stage1.update(metrics.oracle_recalls(p.particles, p.true, p.resolution))
-    return {"stage1": stage1, "chance": chance_level(dataset, p.frame_ids, seed)}
+    stage1["latency_ms"] = float(np.median(p.stage1_ms))
+    out = {"stage1": stage1, "chance": chance_level(dataset, p.frame_ids, seed)}
+    if p.two_stage:
+        refined = metrics.summary(*metrics.pose_errors(p.final, p.true, p.resolution))
+        refined["latency_ms"] = float(np.median(p.stage2_ms))
+        if p.refined.shape[1] > 1:  # best of the K refined candidates (how much a better score could gain)
+            k = p.refined.shape[1]
+            oxy, oth = metrics.pose_errors(p.refined, p.true[:, None], p.resolution[:, None])
+            oxy = np.where(p.mode_valid, oxy, np.inf)
+            refined[f"best_of_{k}_le_1m"] = 100.0 * float(np.mean(np.min(oxy, -1) <= 1.0))
+            refined[f"best_of_{k}_le_0.5m"] = 100.0 * float(np.mean(np.min(oxy, -1) <= 0.5))
+        out["refined"] = refined
+    return out
 
 
 def results_markdown(summary: dict, title: str) -> str:
     s1 = summary["stage1"]
     n = max(int(k.split("_")[2]) for k in s1 if k.startswith("best_of_"))
     rows = {"CF2Loc stage 1 (coarse)": s1}
+    if "refined" in summary:
+        rows["CF2Loc + refiner (fine)"] = summary["refined"]
+    chance = summary["chance"]
     lines = [f"# {title}", "", "Official convention (error <= threshold), %:", "", metrics.table(rows, "le"), "",
              "F3Loc / SemRayLoc convention (error < threshold), %:", "", metrics.table(rows, "lt"), "",
-             f"Chance level (uniform random pose in free space): {summary['chance']['recall_le_1m']:.1f}% at 1 m, "
-             f"{summary['chance']['recall_le_1m_30deg']:.1f}% at 1 m + 30°.", "",
-             f"Median error {s1['median_xy_m']:.2f} m / {s1['median_theta_deg']:.1f}°; "
-             f"best-of-{n} oracle at 1 m: {s1[f'best_of_{n}_le_1m']:.1f}%.", ""]
-    return "\n".join(lines)
+             f"Chance level (uniform random pose in free space): {chance['recall_le_1m']:.1f}% at 1 m, "
+             f"{chance['recall_le_1m_30deg']:.1f}% at 1 m + 30°.", ""]
+    for name, r in rows.items():
+        lines.append(f"{name}: median error {r['median_xy_m']:.2f} m / {r['median_theta_deg']:.1f}°, "
+                     f"mean {r['mean_xy_m']:.2f} m / {r['mean_theta_deg']:.1f}°; "
+                     f"{r['latency_ms']:.1f} ms per query (median share of a batch).")
+    lines += ["", f"Best-of-{n} particle oracle at 1 m: {s1[f'best_of_{n}_le_1m']:.1f}%."]
+    lines += [f"Best of the {k.split('_')[2]} refined candidates at {k.split('_')[-1]}: {v:.1f}%."
+              for k, v in summary.get("refined", {}).items() if k.startswith("best_of_")]
+    return "\n".join(lines + [""])
 
 
 def write_outputs(out_dir: str, dataset: FrameDataset, p: Predictions, summary: dict, title: str) -> None:
@@ -157,18 +291,25 @@ def write_outputs(out_dir: str, dataset: FrameDataset, p: Predictions, summary: 
 
 
 def evaluate(run_dir: str, split: str, out_dir: str | None = None, overrides: tuple[str, ...] = (),
-             batch_size: int = 0, max_queries: int = 0, progress: bool = True) -> dict:
-    """Evaluate the best checkpoint of ``run_dir`` on ``split``; returns the summary."""
-    config, model, variables, meta = load_stage1(run_dir, overrides)
+             batch_size: int = 0, max_queries: int = 0, progress: bool = True, coarse: bool = False) -> dict:
+    """Evaluate the best checkpoint of ``run_dir`` (both stages for a refiner run, unless
+    ``coarse``) on ``split``; returns the summary."""
+    run = load_run(run_dir, overrides, coarse_only=coarse)
+    config = run.config
     mesh = sharding.make_mesh(config.train.num_devices or None)
     dataset = experiment.open_split(config, split, progress)
-    preds = run_stage1(model, variables, config, dataset, mesh, batch_size or config.eval.batch_size,
-                       config.eval.seed, max_queries or config.eval.max_queries, progress)
+    stage2 = RefinerStage(run.refiner, run.refiner_vars, experiment.data_config(run.refiner_config)) if run.two_stage else None
+    preds = run_stage1(run.stage1, run.stage1_vars, config, dataset, mesh, batch_size or config.eval.batch_size,
+                       config.eval.seed, max_queries or config.eval.max_queries, progress, stage2=stage2)
     summary = summarize(dataset, preds, config.eval.seed)
-    summary.update(split=split, checkpoint_step=meta["step"], sample_steps=config.diffusion.sample_steps,
-                   particles=config.diffusion.sample_particles, mode_method=config.modes.method)
+    summary.update(split=split, checkpoint_step=run.stage1_meta["step"], sample_steps=config.diffusion.sample_steps,
+                   particles=config.diffusion.sample_particles, mode_method=config.modes.method,
+                   candidates=config.modes.k)
+    if run.two_stage:
+        summary["refiner_step"] = run.refiner_meta["step"]
     out_dir = out_dir or os.path.join(run_dir, f"eval_{split}")
-    write_outputs(out_dir, dataset, preds, summary, f"{config.dataset.layout} {split} split, step {meta['step']}")
+    steps = f"step {run.stage1_meta['step']}" + (f" + refiner step {run.refiner_meta['step']}" if run.two_stage else "")
+    write_outputs(out_dir, dataset, preds, summary, f"{config.dataset.layout} {split} split, {steps}")
     return summary
 
 
@@ -187,7 +328,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--max-queries", type=int, default=0, help="evaluate only the first N queries")
     p.add_argument("--steps", type=int, help="DDIM steps (default: the config's, 10)")
     p.add_argument("--particles", type=int, help="particles per query (default 64)")
-    p.add_argument("--modes", choices=("top_k", "mean_shift"), help="mode selection")
+    p.add_argument("--modes", choices=("top_k", "mean_shift"), help="mode selection (the refiner's candidates)")
+    p.add_argument("--candidates", type=int, help="candidates per query for the refiner (default 1, official)")
+    p.add_argument("--coarse", action="store_true", help="stage 1 only, even for a refiner run")
     p.add_argument("--no-progress", action="store_true")
     args, rest = p.parse_known_args(argv)
     runtime.configure_cli()
@@ -199,8 +342,9 @@ def main(argv: list[str] | None = None) -> None:
     extra += [f"--config.diffusion.sample_steps={args.steps}"] if args.steps else []
     extra += [f"--config.diffusion.sample_particles={args.particles}"] if args.particles else []
     extra += [f"--config.modes.method={args.modes}"] if args.modes else []
+    extra += [f"--config.modes.k={args.candidates}"] if args.candidates else []
     summary = evaluate(args.checkpoint, args.split, args.out, tuple(extra + rest), args.batch_size,
-                       args.max_queries, not args.no_progress)
+                       args.max_queries, not args.no_progress, args.coarse)
     print(results_markdown(summary, f"{args.split} split"))
 
 

@@ -7,8 +7,10 @@ sections into the dataclasses the library takes, so a wrong key or value fails e
 one line.
 
 Sections: ``dataset`` (where and what), ``data`` (the input pipeline,
-:class:`cf2loc_jax.data.config.DataConfig`), ``model`` (:class:`cf2loc_jax.stage1.Stage1Config`),
-``diffusion``, ``modes`` (KDE / mode selection), ``optim``, ``train``, ``eval``.
+:class:`cf2loc_jax.data.config.DataConfig`), ``model`` (:class:`cf2loc_jax.stage1.Stage1Config`;
+for a refiner, :class:`cf2loc_jax.refiner.RefinerConfig`), ``diffusion``, ``modes`` (KDE / mode
+selection: also the refiner's candidates, ``modes.k`` of them), ``optim``, ``train``, ``eval``;
+a refiner adds ``stage1_run``, ``stage1_convention`` and ``loss`` (:func:`refiner_base`).
 """
 
 from __future__ import annotations
@@ -102,6 +104,40 @@ def stage1_base() -> ml_collections.ConfigDict:
     return c
 
 
+def refiner_base() -> ml_collections.ConfigDict:
+    """Official S3D grayscale dense refiner (official PoseLocalRefiner_S3D_Dense.yaml), trained on
+    a frozen stage-1 run (``stage1_run``). The dataset and the image pipeline (``data.image_*``,
+    ``data.pad_to_multiple``) are the stage-1 run's unless ``dataset.root`` is set; the crop
+    fields of ``data`` follow ``model`` (crop size, output size, orientation, representation)."""
+    from cf2loc_jax.refiner import RefinerConfig
+
+    c = stage1_base()
+    c.stage = 2
+    c.stage1_run = ""  # the frozen stage-1 run directory (required)
+    c.stage1_convention = ""  # "" = any; else the stage-1 coordinate convention the refiner expects
+    c.dataset.root = ""  # "" = the stage-1 run's dataset
+    c.data.batch_size = 16
+    model = _dataclass_dict(RefinerConfig())
+    del model["image"]  # an own image branch comes only from converted official checkpoints
+    c.model = model
+    c.loss = ml_collections.ConfigDict()
+    c.loss.xy_weight = 1.0  # refiner_delta_xy_loss_weight
+    c.loss.theta_weight = 1.0  # refiner_delta_theta_loss_weight
+    c.loss.score_weight = 0.25  # refiner_score_loss_weight
+    c.loss.heatmap_weight = 1.0  # refiner_dense_heatmap_loss_weight
+    c.loss.heatmap_sigma_m = 0.2  # refiner_dense_heatmap_sigma_m
+    c.train.best_metric = "refined_recall_le_0.5m"  # official model selection: val refined 0.5 m recall
+    c.train.val_batch_size = 16
+    return c
+
+
+REFINER_CROP_FIELDS = {  # data field <- model field
+    "refiner_crop_size_m": "crop_size_m",
+    "refiner_crop_out_size": "crop_out_size",
+    "refiner_oriented_crop": "oriented_crop",
+}
+
+
 def _build(cls, section: ml_collections.ConfigDict | dict, name: str, drop: tuple[str, ...] = ()):
     """``cls(**section)`` with nested dataclasses, lists as tuples, and one-line errors."""
     values = dict(section.to_dict() if isinstance(section, ml_collections.ConfigDict) else section)
@@ -125,15 +161,36 @@ def _build(cls, section: ml_collections.ConfigDict | dict, name: str, drop: tupl
 
 
 def model_config(config: ml_collections.ConfigDict):
+    """The typed architecture: :class:`Stage1Config` (stage 1) or :class:`RefinerConfig` (stage 2)."""
+    if config.get("stage", 1) == 2:
+        from cf2loc_jax.refiner import RefinerConfig
+        from cf2loc_jax.stage1 import Stage1Config
+
+        model = config.model.to_dict()
+        image = model.pop("image", None)
+        cfg = _build(RefinerConfig, model, "model")
+        if image is not None:  # a converted checkpoint's own image branch
+            cfg = dataclasses.replace(cfg, image=_build(Stage1Config, image, "model.image", drop=("dav2_checkpoint",)))
+        return cfg
     from cf2loc_jax.stage1 import Stage1Config
 
     return _build(Stage1Config, config.model, "model", drop=("dav2_checkpoint",))
 
 
 def data_config(config: ml_collections.ConfigDict, batch_size: int | None = None):
+    """The typed input pipeline; for stage 2 its crop fields are the model's."""
     from cf2loc_jax.data.config import DataConfig
 
     cfg = _build(DataConfig, config.data, "data")
+    if config.get("stage", 1) == 2:
+        model = model_config(config)
+        synced = {f: getattr(model, m) for f, m in REFINER_CROP_FIELDS.items()}
+        synced["refiner_representation"] = model.representation
+        defaults = DataConfig()
+        for f, v in synced.items():
+            if getattr(cfg, f) not in (v, getattr(defaults, f)):
+                raise InputError(f"config.data.{f} is set by config.model for a refiner; set the model's field instead")
+        cfg = dataclasses.replace(cfg, **synced)
     return dataclasses.replace(cfg, batch_size=batch_size) if batch_size else cfg
 
 
@@ -154,17 +211,21 @@ def open_split(config: ml_collections.ConfigDict, split: str, progress: bool = T
 
 
 def build_model(config: ml_collections.ConfigDict):
-    """The stage-1 network of ``config.model``."""
+    """The network of ``config.model``: :class:`Stage1Model` or :class:`DenseRefiner`."""
+    if config.get("stage", 1) == 2:
+        from cf2loc_jax.refiner import DenseRefiner
+
+        return DenseRefiner(model_config(config))
     from cf2loc_jax.stage1 import Stage1Model
 
     return Stage1Model(model_config(config))
 
 
 def example_batch(config: ml_collections.ConfigDict, batch_size: int, num_rays: int = 40) -> dict:
-    """Zeros shaped like a stage-1 batch of ``config`` (for ``init`` and shape checks)."""
+    """Zeros shaped like a batch of ``config``'s stage (for ``init`` and shape checks)."""
     from cf2loc_jax.data.pipeline import batch_spec
 
-    spec = batch_spec(data_config(config), 1, num_rays)
+    spec = batch_spec(data_config(config), config.get("stage", 1), num_rays)
     return {k: np.zeros((batch_size, *shape), dtype) for k, (shape, dtype) in spec.items()}
 
 

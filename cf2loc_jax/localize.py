@@ -2,8 +2,11 @@
 
 FLOORPLAN is a PNG/JPEG raster (S3D-style gray map or a SemRayLoc-colour semantic map, with
 ``--resolution`` in m/px) or a floorplan JSON (docs/floorplan_schema.md; its resolution is in
-the file). Prints the pose (pixels, metres, degrees) and the stage-1 hypotheses as JSON and
-writes a PNG of the floorplan with the particles, the picked modes and the pose arrow.
+the file). With a refiner run (or a converted two-stage checkpoint) both stages run in one
+``jit``: stage 1's hypotheses, a crop around each candidate, the refined candidates with their
+scores, and the final pose (the best-scored refined one); ``--coarse`` stops after stage 1.
+Prints it all as JSON and writes a PNG of the floorplan with the particles, the candidates, the
+crop boxes, the refined arrows and the final pose.
 
 ``--map-frame``: ``dataset`` (default) for maps stored like the benchmarks' (S3D/F3Loc, ZInD, our
 synthetic world: shown as a picture they are mirror images of the floor seen from above);
@@ -27,7 +30,7 @@ from cf2loc_jax import experiment, floorplan, geometry, runtime, viz
 from cf2loc_jax.data.layouts import gray_of, read_map_file, read_rgb
 from cf2loc_jax.data.transforms import floorplan_input, prepare_image
 from cf2loc_jax.errors import ArgumentParser, InputError, cli
-from cf2loc_jax.inference import SamplerConfig, load_stage1, query_keys, stage1_localize
+from cf2loc_jax.inference import SamplerConfig, load_run, localize_two_stage, query_keys, stage1_localize
 
 
 WALL_BELOW = 128  # gray levels below this count as wall when checking a user's raster
@@ -69,14 +72,17 @@ MAP_FRAMES = ("dataset", "top-down")
 
 
 def localize(image_path: str, floorplan_path: str, run_dir: str, resolution: float | None = None,
-             seed: int = 0, overrides: tuple[str, ...] = (), map_frame: str = "dataset") -> dict[str, Any]:
-    """Stage-1 localization of one photo; returns the JSON-able result (and draws nothing).
+             seed: int = 0, overrides: tuple[str, ...] = (), map_frame: str = "dataset",
+             coarse: bool = False) -> dict[str, Any]:
+    """Localization of one photo (both stages when the run has a refiner and not ``coarse``);
+    returns the JSON-able result (and draws nothing).
 
     Poses are in the floorplan's own pixel frame (see ``--map-frame``), heading
     ``(cos theta, sin theta)`` in (column, row)."""
     if map_frame not in MAP_FRAMES:
         raise InputError(f"--map-frame must be one of {', '.join(MAP_FRAMES)}, got {map_frame!r}")
-    config, model, variables, meta = load_stage1(run_dir, overrides)
+    run = load_run(run_dir, overrides, coarse_only=coarse)
+    config = run.config
     data_cfg = experiment.data_config(config)
     src, background, res = load_floorplan(floorplan_path, resolution, data_cfg.floorplan_representation)
     flip = map_frame == "top-down"
@@ -91,26 +97,61 @@ def localize(image_path: str, floorplan_path: str, run_dir: str, resolution: flo
         "resolution": np.array([res], np.float32),
     }
     sampler = SamplerConfig.from_config(config)
-    fn = jax.jit(functools.partial(stage1_localize, model, sampler=sampler))
-    out = jax.device_get(fn(variables, batch["image"], batch["floorplan"], batch["wh"], batch["resolution"],
-                            query_keys(seed, np.zeros(1, np.int64))))
+    keys = query_keys(seed, np.zeros(1, np.int64))
+    fine = None
+    if run.two_stage:
+        rc = run.refiner.config
+        crop_src = src if rc.representation == data_cfg.floorplan_representation else None
+        if crop_src is None:
+            crop_src = load_floorplan(floorplan_path, resolution, rc.representation)[0]
+            crop_src = np.ascontiguousarray(crop_src[::-1]) if flip else crop_src
+        if rc.crop_size_m / res > 4 * max(h, w):
+            raise InputError(f"the refiner's {rc.crop_size_m} m crop is far larger than the map "
+                             f"({w * res:.2f} x {h * res:.2f} m at {res} m/px): wrong --resolution?", floorplan_path)
+        fn = jax.jit(functools.partial(localize_two_stage, run.stage1, run.refiner, resolution=float(res), sampler=sampler))
+        full = np.asarray(crop_src, np.float32)[None, ..., None]
+        both = jax.device_get(fn(run.variables, batch["image"], batch["floorplan"], full, batch["wh"], keys=keys))
+        out, fine = both.coarse, both.fine
+    else:
+        fn = jax.jit(functools.partial(stage1_localize, run.stage1, sampler=sampler))
+        out = jax.device_get(fn(run.stage1_vars, batch["image"], batch["floorplan"], batch["wh"], batch["resolution"], keys))
     if flip:  # back to the plan's own frame
-        out = out._replace(**{k: geometry.flip_rows_pose(getattr(out, k), np.float32(h))
-                              for k in ("particles", "modes", "pose")})
-    pose = out.pose[0]
+        back = lambda q: geometry.flip_rows_pose(q, np.float32(h))  # noqa: E731
+        out = out._replace(**{k: back(getattr(out, k)) for k in ("particles", "modes", "pose")})
+        if fine is not None:
+            fine = fine._replace(refined=back(fine.refined), pose=back(fine.pose))
+    final = fine.pose[0] if fine is not None else out.pose[0]
+
+    def pose_json(q) -> dict:
+        return {"x_px": float(q[0]), "y_px": float(q[1]), "x_m": float(q[0]) * res, "y_m": float(q[1]) * res,
+                "theta_rad": float(q[2]), "theta_deg": math.degrees(float(q[2]))}
+
     modes = [
         {"pose_px": [float(v) for v in m], "pose_m": [float(m[0]) * res, float(m[1]) * res],
          "theta_deg": math.degrees(float(m[2])), "density": float(d), "valid": bool(ok)}
         for m, d, ok in zip(out.modes[0], out.mode_density[0], out.mode_valid[0])
     ]
-    return {
-        "image": image_path, "floorplan": floorplan_path, "resolution": res, "checkpoint_step": meta["step"],
-        "pose": {"x_px": float(pose[0]), "y_px": float(pose[1]), "x_m": float(pose[0]) * res,
-                 "y_m": float(pose[1]) * res, "theta_rad": float(pose[2]), "theta_deg": math.degrees(float(pose[2]))},
+    result = {
+        "image": image_path, "floorplan": floorplan_path, "resolution": res, "checkpoint_step": run.stage1_meta["step"],
+        "stages": 2 if fine is not None else 1,
+        "pose": pose_json(final),
+        "coarse_pose": pose_json(out.pose[0]),
         "hypotheses": modes,
         "particles_px": [[float(v) for v in p] for p in out.particles[0]],
-        "_picture": (background, photo, out.particles[0], out.modes[0][out.mode_valid[0]], pose),
     }
+    valid = out.mode_valid[0]
+    refined = None
+    if fine is not None:
+        result["refiner_step"] = run.refiner_meta["step"]
+        result["refined"] = [dict(pose_json(q), score=float(sc), candidate=i)
+                             for i, (q, sc, ok) in enumerate(zip(fine.refined[0], fine.score[0], valid)) if ok]
+        refined = fine.refined[0][valid]
+    rc = run.refiner.config if run.two_stage else None
+    result["_picture"] = dict(map_img=background, resolution=res, particles=out.particles[0], modes=out.modes[0][valid],
+                              pose=final, photo=photo, refined=refined,
+                              crops=out.modes[0][valid] if rc else None,
+                              crop_size_m=rc.crop_size_m if rc else 5.0, crop_oriented=rc.oriented_crop if rc else True)
+    return result
 
 
 @cli
@@ -127,18 +168,18 @@ def main(argv: list[str] | None = None) -> None:
                    help="dataset: stored like the benchmarks' maps; top-down: a plan drawn as seen from above")
     p.add_argument("--true-pose", type=float, nargs=3, metavar=("X_PX", "Y_PX", "THETA"),
                    help="draw a known pose too (green)")
+    p.add_argument("--coarse", action="store_true", help="stage 1 only, even for a refiner run")
     args, rest = p.parse_known_args(argv)
     runtime.configure_cli()
     bad = [a for a in rest if not a.startswith("--config.")]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)}")
     result = localize(args.image, args.floorplan, args.checkpoint, args.resolution, args.seed, tuple(rest),
-                      args.map_frame)
-    background, photo, particles, modes, pose = result.pop("_picture")
+                      args.map_frame, args.coarse)
+    picture = result.pop("_picture")
     out = args.out or os.path.splitext(os.path.basename(args.image))[0] + "_localized.png"  # never into a dataset
-    picture = viz.draw_localization(background, result["resolution"], particles=particles, modes=modes, pose=pose,
-                                    true_pose=np.asarray(args.true_pose) if args.true_pose else None, photo=photo)
-    viz.write_png(out, picture)
+    image = viz.draw_localization(**picture, true_pose=np.asarray(args.true_pose) if args.true_pose else None)
+    viz.write_png(out, image)
     result["picture"] = out
     print(json.dumps(result, indent=2))
 

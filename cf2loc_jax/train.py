@@ -1,4 +1,9 @@
-"""Stage-1 training: ``python -m cf2loc_jax.train --config configs/NAME.py --workdir DIR [--config.x=y]``.
+"""Training: ``python -m cf2loc_jax.train --config configs/NAME.py --workdir DIR [--config.x=y]``.
+
+Stage 1 (``config.stage = 1``) trains the diffusion localizer; stage 2 (``configs/*_refiner.py``,
+``--config.stage1_run=RUN``) trains the dense refiner on the frozen stage-1 run's image tokens.
+A :class:`Task` holds what differs between the stages (model, loss, initial variables, loader,
+validation, the frozen inputs); the loop, the update step and the checkpoints are shared.
 
 One pure update function (``train_step``), jitted once with donation and explicit shardings over
 a ``('data',)`` mesh: the global batch is split across devices, parameters and optimizer state
@@ -11,6 +16,7 @@ the best one by validation recall; metrics go to ``DIR/metrics.jsonl``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -28,9 +34,12 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from cf2loc_jax import checkpoints, configlib, diffusion, evaluate, experiment, geometry, metrics, runtime, sharding
-from cf2loc_jax.data.pipeline import stage1_loader
+from cf2loc_jax import (
+    checkpoints, configlib, diffusion, evaluate, experiment, geometry, inference, metrics, refiner, runtime, sharding,
+)
+from cf2loc_jax.data.pipeline import stage1_loader, stage2_loader
 from cf2loc_jax.errors import ArgumentParser, InputError, cli
+from cf2loc_jax.refiner import DenseRefiner
 from cf2loc_jax.stage1 import Stage1Model
 
 
@@ -75,12 +84,14 @@ def lr_schedule(optim: ml_collections.ConfigDict, steps_per_epoch: int, epochs: 
     return sched
 
 
-def trainable_labels(params: Any, freeze_backbone: bool) -> Any:
-    """``'frozen'`` for the image backbone when it is frozen, ``'train'`` elsewhere."""
+def trainable_labels(params: Any, freeze_backbone: bool, freeze_image_branch: bool = False) -> Any:
+    """``'frozen'`` for the image backbone when it is frozen (stage 1) or for the whole image
+    branch (a refiner's own copy is never trained), ``'train'`` elsewhere."""
 
     def label(path, _):
         names = [getattr(p, "key", str(p)) for p in path]
-        frozen = freeze_backbone and "image_encoder" in names and "backbone" in names
+        image = "image_encoder" in names
+        frozen = image and (freeze_image_branch or (freeze_backbone and "backbone" in names))
         return "frozen" if frozen else "train"
 
     return jax.tree_util.tree_map_with_path(label, params)
@@ -93,8 +104,9 @@ def make_optimizer(config: ml_collections.ConfigDict, params: Any, steps_per_epo
         optax.adamw(lr_schedule(o, steps_per_epoch, config.train.epochs, config.train.max_steps),
                     b1=o.b1, b2=o.b2, eps=o.eps, weight_decay=o.weight_decay),
     ))
-    freeze = bool(config.model.freeze_image_backbone)
-    return optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, trainable_labels(params, freeze))
+    stage2 = config.get("stage", 1) == 2
+    labels = trainable_labels(params, not stage2 and bool(config.model.freeze_image_backbone), stage2)
+    return optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, labels)
 
 
 # --------------------------------------------------------------------------- model and state
@@ -120,9 +132,20 @@ def init_variables(model: Stage1Model, config: ml_collections.ConfigDict, key: j
     return variables
 
 
+def init_refiner_variables(model: DenseRefiner, config: ml_collections.ConfigDict, key: jax.Array) -> dict:
+    """Random initial ``{'params', 'batch_stats'}`` of a refiner."""
+    b = experiment.example_batch(config, 1)
+    tokens = jnp.zeros((1, 1, model.config.feature_dim))
+    args = (key, b["local_map"], b["candidate"], b["wh"], tokens)
+    init = jax.jit(functools.partial(model.init, train=False)).lower(*args).compile(INIT_COMPILER_OPTIONS)
+    variables = init(*args)
+    return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+
+
 def create_state(model, config, key, steps_per_epoch) -> tuple[TrainState, optax.GradientTransformation]:
     init_key, train_key = jax.random.split(key)
-    variables = init_variables(model, config, init_key)
+    init = init_refiner_variables if isinstance(model, DenseRefiner) else init_variables
+    variables = init(model, config, init_key)
     tx = make_optimizer(config, variables["params"], steps_per_epoch)
     state = TrainState(jnp.int32(0), variables["params"], variables["batch_stats"], tx.init(variables["params"]), train_key)
     return state, tx
@@ -158,27 +181,70 @@ def stage1_loss(model: Stage1Model, params, batch_stats, batch: dict, key: jax.A
     return loss, ({"loss": loss, **terms}, new_stats)
 
 
-def train_step(state: TrainState, batch: dict, *, model: Stage1Model, tx: optax.GradientTransformation,
-               config: ml_collections.ConfigDict, lr_fn: Callable) -> tuple[TrainState, dict]:
-    """One optimizer step (pure): returns the new state and scalar metrics."""
+def stage2_loss(model: DenseRefiner, stage1: Stage1Model, params, batch_stats, batch: dict, key: jax.Array,
+                frozen: Any, config: ml_collections.ConfigDict, train: bool) -> tuple[jax.Array, tuple[dict, Any]]:
+    """The official refiner objective: SmoothL1(dxy) + (1 - cos dtheta) + CE(heatmap) + BCE(score),
+    weighted by ``config.loss``, on the frozen stage-1 image tokens (``frozen`` = stage-1 variables)."""
+    variables = {"params": params, "batch_stats": batch_stats}
+    if model.config.own_image_branch:
+        tokens = model.apply(variables, batch["image"], method=DenseRefiner.encode_image)
+    else:
+        tokens = jax.lax.stop_gradient(stage1.apply(frozen, batch["image"], method=Stage1Model.encode_image))
+    args = (batch["local_map"], batch["candidate"], batch["wh"], tokens)
+    if train:
+        out, updates = model.apply(variables, *args, train=True, rngs={"dropout": key}, mutable=["batch_stats"])
+        new_stats = updates["batch_stats"]
+    else:
+        out, new_stats = model.apply(variables, *args, train=False), batch_stats
+    w = config.loss
+    terms = refiner.refiner_loss_terms(out, batch, model.config.crop_size_m, w.heatmap_sigma_m)
+    loss = (w.xy_weight * terms["xy_loss"] + w.theta_weight * terms["theta_loss"]
+            + w.score_weight * terms["score_loss"] + w.heatmap_weight * terms["heatmap_loss"])
+    return loss, ({"loss": loss, **terms}, new_stats)
+
+
+LossFn = Callable[[Any, Any, dict, jax.Array, Any], tuple[jax.Array, tuple[dict, Any]]]
+
+
+def train_step(state: TrainState, batch: dict, frozen: Any, *, loss_fn: LossFn, tx: optax.GradientTransformation,
+               lr_fn: Callable) -> tuple[TrainState, dict]:
+    """One optimizer step (pure): returns the new state and scalar metrics. ``loss_fn(params,
+    batch_stats, batch, key, frozen)``; ``frozen`` holds inputs that are not trained (stage 2:
+    the stage-1 variables)."""
     key = jax.random.fold_in(state.key, state.step)
-    grad_fn = jax.value_and_grad(stage1_loss, argnums=1, has_aux=True)
-    (_, (logs, new_stats)), grads = grad_fn(model, state.params, state.batch_stats, batch, key, config, True)
+    grad_fn = jax.value_and_grad(loss_fn, argnums=0, has_aux=True)
+    (_, (logs, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key, frozen)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     logs = dict(logs, grad_norm=optax.tree.norm(grads), lr=lr_fn(state.step))
     return state.replace(step=state.step + 1, params=params, batch_stats=new_stats, opt_state=opt_state), logs
 
 
-def jit_train_step(model, tx, config, lr_fn, mesh, state: TrainState):
+def jit_update(loss_fn: LossFn, tx, lr_fn, mesh, state: TrainState, frozen: Any = None):
+    """``step(state, batch) -> (state, logs)``: :func:`train_step` jitted once, the state donated,
+    the batch split over the mesh's data axis, state and ``frozen`` replicated."""
     repl, rows = sharding.replicated(mesh), sharding.batch_sharded(mesh)
     state_sh = jax.tree.map(lambda _: repl, state)
-    return jax.jit(
-        functools.partial(train_step, model=model, tx=tx, config=config, lr_fn=lr_fn),
-        in_shardings=(state_sh, rows),
+    frozen = sharding.put_replicated({} if frozen is None else frozen, mesh)
+    step = jax.jit(
+        functools.partial(train_step, loss_fn=loss_fn, tx=tx, lr_fn=lr_fn),
+        in_shardings=(state_sh, rows, jax.tree.map(lambda _: repl, frozen)),
         out_shardings=(state_sh, repl),
         donate_argnums=0,
     )
+    return lambda s, batch: step(s, batch, frozen)
+
+
+def stage1_loss_fn(model: Stage1Model, config: ml_collections.ConfigDict) -> LossFn:
+    def loss_fn(params, batch_stats, batch, key, _frozen):
+        return stage1_loss(model, params, batch_stats, batch, key, config, True)
+
+    return loss_fn
+
+
+def jit_train_step(model, tx, config, lr_fn, mesh, state: TrainState):
+    """The stage-1 update step (see :func:`jit_update`)."""
+    return jit_update(stage1_loss_fn(model, config), tx, lr_fn, mesh, state)
 
 
 # --------------------------------------------------------------------------- validation
@@ -190,6 +256,101 @@ def validate(model, variables, config, dataset, mesh, max_queries: int = 0, fram
                                 config.eval.seed, max_queries, progress=False, frames=frames)
     xy, th = metrics.pose_errors(preds.pose, preds.true, preds.resolution)
     return {**metrics.summary(xy, th), **metrics.oracle_recalls(preds.particles, preds.true, preds.resolution)}
+
+
+def validate_refiner(model: DenseRefiner, variables, stage1: Stage1Model, stage1_vars, config, dataset, mesh,
+                     max_queries: int = 0, frames=None) -> dict:
+    """Refined recall from the validation split's fixed jittered candidates (official model
+    selection: val refined 0.5 m recall), beside the candidates' own recall."""
+    preds = evaluate.run_refiner_on_jitter(model, variables, stage1, stage1_vars, config, dataset, mesh,
+                                           config.train.val_batch_size, max_queries, frames)
+    out = {}
+    for name, (pose, true, res) in preds.items():  # "refined", "candidate"
+        summary = metrics.summary(*metrics.pose_errors(pose, true, res))
+        out.update({f"{name}_{k}": v for k, v in summary.items()})
+        if name == "refined":
+            out.update(summary)
+    return out
+
+
+# --------------------------------------------------------------------------- tasks
+
+
+@dataclasses.dataclass
+class Task:
+    """What differs between training stage 1 and stage 2."""
+
+    model: Any
+    loss_fn: LossFn
+    loader: Callable  # (dataset, data config, training) -> BatchLoader
+    validate: Callable[[dict, Any, Any, np.ndarray | None], dict]  # (variables, dataset, mesh, frames)
+    frozen: Any = None
+    meta: dict = dataclasses.field(default_factory=dict)
+
+
+def resolve_stage1_run(config: ml_collections.ConfigDict, workdir: str) -> str:
+    """The stage-1 run of a refiner config: ``stage1_run`` as given, or relative to ``workdir``
+    (where a run directory records it)."""
+    run = config.stage1_run
+    if not run:
+        raise InputError("a refiner needs its stage-1 run: --config.stage1_run=RUN_DIR")
+    for candidate in (os.path.join(workdir, run), run):
+        if os.path.isfile(os.path.join(candidate, checkpoints.CONFIG_FILE)):
+            return os.path.normpath(candidate)
+    raise InputError("stage-1 run not found (no config.json)", run)
+
+
+def with_stage1(config: ml_collections.ConfigDict, workdir: str) -> tuple[ml_collections.ConfigDict, tuple]:
+    """The refiner config completed from its frozen stage-1 run (dataset when ``dataset.root`` is
+    empty, the image pipeline always, ``stage1_run`` relative to ``workdir``) and ``(config,
+    model, variables, meta)`` of that run. Refuses a run of another dataset layout, map input
+    mode or (with ``stage1_convention``) coordinate convention."""
+    run = resolve_stage1_run(config, workdir)
+    s1_config, s1_model, s1_vars, s1_meta = inference.load_stage1(run)
+    s1 = experiment.model_config(s1_config)
+    r = experiment.model_config(config)
+    if r.map_input_mode != s1.map_input_mode:
+        raise InputError(f"the refiner reads {r.map_input_mode} maps, the stage-1 run {s1.map_input_mode}: "
+                         "use a refiner config of the same map input mode", run)
+    if config.stage1_convention and config.stage1_convention != s1.coordinate_convention:
+        raise InputError(f"the refiner expects a stage-1 run with the {config.stage1_convention} coordinate "
+                         f"convention, this one uses {s1.coordinate_convention}", run)
+    if r.feature_dim != s1.feature_dim:
+        raise InputError(f"model.feature_dim {r.feature_dim} != the stage-1 image tokens' width {s1.feature_dim}", run)
+    config = config.copy_and_resolve_references()
+    with config.unlocked():
+        if not config.dataset.root:
+            config.dataset = s1_config.dataset
+        elif config.dataset.layout != s1_config.dataset.layout:
+            raise InputError(f"dataset layout {config.dataset.layout} differs from the stage-1 run's "
+                             f"{s1_config.dataset.layout} (another pose convention)", run)
+        for f in ("image_size", "image_mean", "image_std", "pad_to_multiple"):
+            config.data[f] = s1_config.data[f]
+        config.stage1_run = os.path.relpath(os.path.abspath(run), os.path.abspath(workdir))
+    config.lock()
+    return config, (s1_config, s1_model, s1_vars, s1_meta)
+
+
+def make_task(config: ml_collections.ConfigDict, stage1: tuple | None = None) -> Task:
+    """The :class:`Task` of ``config.stage`` (``stage1`` from :func:`with_stage1` for stage 2)."""
+    model = experiment.build_model(config)
+    if config.stage == 1:
+        def validate_fn(variables, dataset, mesh, frames):
+            return validate(model, variables, config, dataset, mesh, config.train.val_max_queries, frames)
+
+        return Task(model, stage1_loss_fn(model, config), stage1_loader, validate_fn)
+    if config.stage != 2 or stage1 is None:
+        raise InputError(f"config.stage must be 1 or 2 (with a stage-1 run), got {config.stage}")
+    _, s1_model, s1_vars, s1_meta = stage1
+
+    def loss_fn(params, batch_stats, batch, key, frozen):
+        return stage2_loss(model, s1_model, params, batch_stats, batch, key, frozen, config, True)
+
+    def validate_fn(variables, dataset, mesh, frames):
+        return validate_refiner(model, variables, s1_model, s1_vars, config, dataset, mesh,
+                                config.train.val_max_queries, frames)
+
+    return Task(model, loss_fn, stage2_loader, validate_fn, frozen=s1_vars, meta={"stage1_step": s1_meta["step"]})
 
 
 # --------------------------------------------------------------------------- loop
@@ -211,10 +372,13 @@ def _scalars(tree: dict) -> dict:
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress: bool = True) -> dict:
-    """Train stage 1 in ``workdir`` (resuming from its latest checkpoint); returns the last
-    validation metrics (and ``best``)."""
-    if config.stage != 1:
-        raise InputError(f"config.stage is {config.stage}; this trainer trains stage 1")
+    """Train ``config.stage`` in ``workdir`` (resuming from its latest checkpoint); returns the
+    last validation metrics (and ``best``)."""
+    stage1 = None
+    if config.get("stage") == 2:
+        config, stage1 = with_stage1(config, workdir)
+    elif config.get("stage") != 1:
+        raise InputError(f"config.stage must be 1 or 2, got {config.get('stage')}")
     os.makedirs(workdir, exist_ok=True)
     saved = os.path.join(workdir, checkpoints.CONFIG_FILE)
     if os.path.exists(saved):
@@ -227,10 +391,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
     data_cfg = experiment.data_config(config)
     sharding.check_batch_size(data_cfg.batch_size, mesh)
 
+    task = make_task(config, stage1)
     train_ds = experiment.open_split(config, config.dataset.train_split, progress)
     val_ds = experiment.open_split(config, config.dataset.val_split, progress)
     val_frames = experiment.validation_frames(config, val_ds)
-    loader = stage1_loader(train_ds, data_cfg, training=True)
+    loader = task.loader(train_ds, data_cfg, training=True)
     steps_per_epoch = loader.steps_per_epoch
     if steps_per_epoch == 0:
         raise InputError(f"train split has {len(train_ds)} frames, fewer than one batch of {data_cfg.batch_size}")
@@ -239,7 +404,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
         total_steps = min(total_steps, config.train.max_steps)
     eval_every = config.train.eval_every_steps or steps_per_epoch
 
-    model = experiment.build_model(config)
+    model = task.model
     state, tx = create_state(model, config, jax.random.PRNGKey(config.seed), steps_per_epoch)
     lr_fn = lr_schedule(config.optim, steps_per_epoch, config.train.epochs, config.train.max_steps)
     ckpt = checkpoints.RunCheckpoints(workdir, keep_latest=config.train.keep_checkpoints)
@@ -253,13 +418,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
                            train_vars["opt_state"], train_vars["key"])
         loader.set_state(data_state)
     state = sharding.put_replicated(state, mesh)
-    step_fn = jit_train_step(model, tx, config, lr_fn, mesh, state)
+    step_fn = jit_update(task.loss_fn, tx, lr_fn, mesh, state, task.frozen)
     writer = MetricsWriter(workdir)
 
     def save_latest():
         ckpt.save_latest(int(state.step), {"params": state.params, "batch_stats": state.batch_stats},
                          {"step": state.step, "opt_state": state.opt_state, "key": state.key},
-                         loader.get_state(), {"epoch": loader.epoch, "step": int(state.step)})
+                         loader.get_state(), {"epoch": loader.epoch, "step": int(state.step), **task.meta})
 
     step = int(state.step)
     last_val: dict = {}
@@ -282,16 +447,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
                 writer.write(rec)
                 bar.set_postfix(loss=f"{rec['loss']:.4f}", lr=f"{rec['lr']:.2e}")
             if step % eval_every == 0 or step == total_steps:
-                last_val = validate(model, state.variables(), config, val_ds, mesh, config.train.val_max_queries,
-                                    val_frames)
+                last_val = task.validate(state.variables(), val_ds, mesh, val_frames)
                 writer.write({"step": step, "epoch": step / steps_per_epoch, "split": "val", **last_val})
                 value = last_val.get(config.train.best_metric, -math.inf)
                 bar.write(f"[val] step {step}: " + ", ".join(
-                    f"{k}={last_val[k]:.3g}" for k in ("recall_le_1m", "recall_le_0.5m", "median_xy_m") if k in last_val))
+                    f"{k}={last_val[k]:.3g}" for k in ("recall_le_1m", "recall_le_0.5m", "recall_le_0.1m", "median_xy_m")
+                    if k in last_val))
                 if value > best:
                     best = value
                     ckpt.save_best(step, {"params": state.params, "batch_stats": state.batch_stats},
-                                   {"metric": config.train.best_metric, "value": value, "step": step, "val": last_val})
+                                   {"metric": config.train.best_metric, "value": value, "step": step, "val": last_val,
+                                    **task.meta})
                 save_latest()
             elif step % config.train.checkpoint_every_steps == 0:
                 save_latest()
@@ -306,7 +472,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
 @cli
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
-    p = ArgumentParser(prog="cf2loc_jax.train", description="Train CF2Loc stage 1.")
+    p = ArgumentParser(prog="cf2loc_jax.train", description="Train CF2Loc stage 1 or the stage-2 refiner.")
     p.add_argument("--config", required=True, help="experiment file, e.g. configs/synthetic.py")
     p.add_argument("--workdir", required=True, help="run directory (resumes if it holds a checkpoint)")
     p.add_argument("--no-progress", action="store_true")

@@ -1,4 +1,5 @@
-"""Pictures people can look at: a floorplan with particles, picked modes and the pose arrow."""
+"""Pictures people can look at: a floorplan with particles, picked modes, the refiner's crop
+boxes and refined poses, and the final pose arrow."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ PARTICLE = (40, 120, 255)
 MODE = (255, 140, 0)
 PRED = (220, 20, 60)
 TRUE = (20, 160, 60)
+CROP = (150, 60, 200)
+REFINED = (255, 120, 180)
 
 
 def _to_rgb(map_img: np.ndarray) -> np.ndarray:
@@ -36,12 +39,18 @@ def draw_localization(
     pose: np.ndarray | None = None,
     true_pose: np.ndarray | None = None,
     photo: np.ndarray | None = None,
+    crops: np.ndarray | None = None,
+    crop_size_m: float = 5.0,
+    crop_oriented: bool = True,
+    refined: np.ndarray | None = None,
     max_side: int = 900,
     arrow_m: float = 0.6,
 ) -> np.ndarray:
     """RGB picture: the map (upscaled/downscaled to ``max_side``), particles as small arrows,
-    modes as rings, the estimate (red) and ground truth (green) as big arrows; the query photo
-    (if given) is stacked above. Poses are ``[..., 3]`` in map pixels."""
+    modes as rings, the refiner's crop boxes around ``crops`` (purple; oriented with the
+    candidate's heading) and the ``refined`` poses (pink arrows), the estimate (red) and ground
+    truth (green) as big arrows; the query photo (if given) is stacked above. Poses are
+    ``[..., 3]`` in map pixels."""
     base = _to_rgb(map_img)
     h, w = base.shape[:2]
     scale = max_side / max(h, w)
@@ -55,6 +64,17 @@ def draw_localization(
         for p in np.asarray(modes).reshape(-1, 3):
             c = (int(round(p[0] * scale)), int(round(p[1] * scale)))
             cv2.circle(img, c, max(4, int(0.35 * arrow_px)), MODE, 2, cv2.LINE_AA)
+    if crops is not None:
+        half = 0.5 * crop_size_m / resolution
+        corners = np.array([[half, half], [half, -half], [-half, -half], [-half, half]])
+        for p in np.asarray(crops).reshape(-1, 3):
+            t = float(p[2]) if crop_oriented else 0.0
+            rot = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+            pts = (corners @ rot.T + np.asarray(p[:2], float)) * scale
+            cv2.polylines(img, [np.round(pts).astype(np.int32)], True, CROP, 1, cv2.LINE_AA)
+    if refined is not None:
+        for p in np.asarray(refined).reshape(-1, 3):
+            _arrow(img, p, scale, 0.8 * arrow_px, REFINED, 2)
     if true_pose is not None:
         _arrow(img, true_pose, scale, arrow_px, TRUE, 3)
     if pose is not None:

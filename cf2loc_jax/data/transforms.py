@@ -146,6 +146,16 @@ def refiner_targets(pose: np.ndarray, cand: np.ndarray, resolution: float, cfg: 
             "score_target": np.float32(score)}
 
 
+def refiner_crop(src: np.ndarray, pose: np.ndarray, resolution: float, cfg: DataConfig) -> np.ndarray:
+    """The refiner's input crop around ``pose`` (the official OpenCV crop, then
+    :func:`local_map_input`): oriented or axis-aligned, area for gray, nearest for labels."""
+    crop_fn = floorplan.crop_oriented if cfg.refiner_oriented_crop else floorplan.crop_axis_aligned
+    onehot = cfg.refiner_representation == "onehot"
+    crop = crop_fn(src, pose, resolution, cfg.refiner_crop_size_m, cfg.refiner_crop_out_size,
+                   nearest=onehot, border_value=floorplan.LABEL_OTHER if onehot else 255)
+    return local_map_input(crop, cfg.refiner_representation)
+
+
 def local_map_input(crop: np.ndarray, representation: str) -> np.ndarray:
     """Refiner crop -> float32 ``[s, s, C]``: gray / 255 (C = 1) or one-hot (C = 5)."""
     if representation == "gray":
@@ -220,10 +230,6 @@ class Stage2Transform(FrameTransform):
         cfg = self.config
         h, w = src.shape[:2]
         cand = sample_candidate(pose, (w, h), scene.resolution, rng, cfg)
-        crop_fn = floorplan.crop_oriented if cfg.refiner_oriented_crop else floorplan.crop_axis_aligned
-        onehot = cfg.refiner_representation == "onehot"
-        crop = crop_fn(src, cand, scene.resolution, cfg.refiner_crop_size_m, cfg.refiner_crop_out_size,
-                       nearest=onehot, border_value=floorplan.LABEL_OTHER if onehot else 255)
-        return {"local_map": local_map_input(crop, cfg.refiner_representation),
+        return {"local_map": refiner_crop(src, cand, scene.resolution, cfg),
                 "candidate": cand.astype(np.float32),
                 **refiner_targets(pose, cand, scene.resolution, cfg)}
