@@ -1,4 +1,5 @@
-"""Checkpoint import: ``python -m cf2loc_jax.convert official --stage1 CKPT --official-config YAML --out DIR``.
+"""Checkpoint import: ``python -m cf2loc_jax.convert official --stage1 CKPT --official-config YAML
+[--refiner REF.ckpt [--refiner-config REF.yaml]] --out DIR``.
 
 Turns a released official stage-1 Lightning checkpoint (``PoseQueryDiffusionLocalizer``, a
 ``torch.save`` zip read by :mod:`cf2loc_jax.torch_checkpoint`: no PyTorch needed) into a run
@@ -16,6 +17,14 @@ directory that ``evaluate`` and ``localize`` accept (``config.json`` + ``checkpo
 - The stage-1 checkpoint carries its own copy of the DA-V2 backbone, which the official code
   uses. ``--dav2 depth_anything_v2_vits.pth`` supplies the backbone for a checkpoint without
   one; replacing a present backbone needs ``--dav2-overrides``.
+- ``--refiner REF.ckpt`` (an official ``PoseLocalRefinerLightning`` checkpoint, every key under
+  ``refiner.``) adds stage 2: its config comes from ``--refiner-config`` (the official
+  ``PoseLocalRefiner_*.yaml``) or, without it, from the checkpoint's ``hyper_parameters``;
+  its weights go through :func:`cf2loc_jax.weights.convert_refiner` (the keys the dense forward
+  never reads are listed in ``meta.json``). The refiner carries a copy of the stage-1 image
+  branch: when it equals stage 1's (as the official training leaves it, frozen) both stages
+  share one image encoding; otherwise the refiner keeps and runs its own copy, as the official
+  evaluation does. ``DIR`` is then the refiner run and ``DIR/stage1`` the stage-1 run.
 - The run directory is written into ``DIR.tmp-XXXX`` and renamed when complete; an existing
   non-empty ``DIR`` is replaced only with ``--overwrite``.
 """
@@ -315,7 +324,7 @@ def derive_config(yaml_cfg: Mapping, header: Mapping | None, yaml_path: str, ckp
                          unknown_keys(yaml_cfg))
 
 
-def read_official_yaml(path: str) -> dict:
+def read_official_yaml(path: str, stage: int = 1) -> dict:
     if not os.path.isfile(path):
         raise InputError("no such file", path)
     try:
@@ -326,9 +335,11 @@ def read_official_yaml(path: str) -> dict:
     if not isinstance(cfg, dict):
         raise InputError("an official config must be a YAML mapping", path)
     refiner = sorted(k for k in cfg if str(k).startswith("refiner_"))
-    if refiner:
+    if refiner and stage == 1:
         raise InputError(f"this is a refiner (stage-2) config ({refiner[0]}, ...); pass the stage-1 "
-                         "PoseQueryDiffusion_*.yaml", path)
+                         "PoseQueryDiffusion_*.yaml (and this one as --refiner-config)", path)
+    if not refiner and stage == 2:
+        raise InputError("no refiner_* keys: not a refiner (PoseLocalRefiner_*.yaml) config", path)
     return cfg
 
 
@@ -434,21 +445,28 @@ def _fresh_dir(prefix: str) -> str:
             continue
 
 
+def _write_run(path: str, config: ml_collections.ConfigDict, variables: dict, meta: dict) -> None:
+    checkpoints.write_config(path, config)
+    store = checkpoints.RunCheckpoints(path)
+    try:
+        store.save_best(0, variables, meta)
+        store.wait()
+    finally:
+        store.close()
+
+
 def write_run_dir(out: str, config: ml_collections.ConfigDict, variables: dict, meta: dict,
-                  overwrite: bool = False) -> None:
-    """``config.json`` + ``checkpoints/best/0`` built in ``OUT.tmp-XXXX``, then renamed to ``out``."""
+                  overwrite: bool = False, nested: Mapping[str, tuple] | None = None) -> None:
+    """``config.json`` + ``checkpoints/best/0`` (and ``nested`` runs ``{name: (config, variables,
+    meta)}`` in subfolders) built in ``OUT.tmp-XXXX``, then renamed to ``out``."""
     out = os.path.abspath(out)
     _check_out(out, overwrite)
     os.makedirs(os.path.dirname(out), exist_ok=True)
     tmp = _fresh_dir(out + ".tmp-")
     try:
-        checkpoints.write_config(tmp, config)
-        store = checkpoints.RunCheckpoints(tmp)
-        try:
-            store.save_best(0, variables, meta)
-            store.wait()
-        finally:
-            store.close()
+        _write_run(tmp, config, variables, meta)
+        for name, run in (nested or {}).items():
+            _write_run(os.path.join(tmp, name), *run)
         old = None
         if os.path.isdir(out):
             old = _fresh_dir(out + ".old-")
@@ -470,10 +488,109 @@ def write_run_dir(out: str, config: ml_collections.ConfigDict, variables: dict, 
 # --------------------------------------------------------------------------- conversion
 
 
+STAGE1_SUBDIR = "stage1"  # where a two-stage conversion puts the stage-1 run
+
+
+def read_refiner_checkpoint(path: str) -> tuple[dict[str, np.ndarray], dict | None]:
+    """``(state_dict, config)`` of an official refiner checkpoint (config from its header)."""
+    obj = torch_checkpoint.load(path)
+    if not isinstance(obj, dict) or "state_dict" not in obj:
+        raise InputError("no state_dict: not a Lightning checkpoint", path)
+    state_dict = torch_checkpoint.flat_state_dict(obj, path)
+    if not state_dict or not all(k.startswith(weights.REFINER) for k in state_dict):
+        raise InputError("not a refiner checkpoint (its keys are not all under refiner.); "
+                         "a stage-1 checkpoint goes to --stage1", path)
+    header = obj.get("hyper_parameters")
+    if isinstance(header, dict) and isinstance(header.get("config"), dict):
+        header = header["config"]
+    return state_dict, header if isinstance(header, dict) and header else None
+
+
+REFINER_IMAGE_PREFIXES = tuple(weights.REFINER + k for k in ("image_encoder.", "image_norm.", "image_mixer."))
+
+
+def convert_refiner_checkpoint(path: str, refiner_yaml: str | None, stage1_config: ml_collections.ConfigDict,
+                               stage1_params: Mapping) -> tuple[ml_collections.ConfigDict, dict, dict]:
+    """``(config, variables, meta)`` of the refiner run for an official refiner checkpoint
+    trained on the stage 1 of ``stage1_config``."""
+    from cf2loc_jax.refiner import RefinerConfig
+
+    state_dict, header = read_refiner_checkpoint(path)
+    cfg = read_official_yaml(refiner_yaml, stage=2) if refiner_yaml else header
+    source = refiner_yaml or f"{path} (hyper_parameters)"
+    if cfg is None:
+        raise InputError("the refiner checkpoint has no hyper_parameters: pass --refiner-config "
+                         "PoseLocalRefiner_*.yaml", path)
+    s1 = experiment.model_config(stage1_config)
+    try:
+        rcfg = RefinerConfig.from_official(cfg, image=s1)
+    except ValueError as e:
+        raise InputError(str(e), source)
+    for key, ours in (("diffusion_map_input_mode", s1.map_input_mode),
+                      ("diffusion_coordinate_convention", s1.coordinate_convention)):
+        theirs = cfg.get(key, "legacy_normalized_v0" if key == "diffusion_coordinate_convention" else None)
+        if theirs is not None and theirs != ours:
+            raise InputError(f"the refiner was trained on a stage 1 with {key}={theirs!r}; this stage 1 has {ours!r}",
+                             source)
+    if rcfg.map_input_mode != s1.map_input_mode:
+        raise InputError(f"refiner_map_input_mode {rcfg.map_input_mode!r} differs from the stage-1 "
+                         f"{s1.map_input_mode!r}", source)
+    has_copy = any(k.startswith(REFINER_IMAGE_PREFIXES) for k in state_dict)
+    image_diff = None
+    if has_copy:
+        try:
+            full = weights.convert_refiner(state_dict, dataclasses.replace(rcfg, own_image_branch=True))
+        except InputError as e:
+            raise InputError(e.message, path)
+        image_diff = _max_abs_diff(full.params["image_encoder"], stage1_params["image_encoder"])
+    own = has_copy and image_diff != 0.0
+    try:
+        converted = weights.convert_refiner(state_dict, dataclasses.replace(rcfg, own_image_branch=own))
+    except InputError as e:
+        raise InputError(e.message, path)
+
+    config = experiment.refiner_base()
+    config.stage1_run = STAGE1_SUBDIR
+    config.stage1_convention = s1.coordinate_convention
+    config.dataset = stage1_config.dataset
+    for f in ("image_size", "image_mean", "image_std", "pad_to_multiple"):
+        config.data[f] = stage1_config.data[f]
+    for f in dataclasses.fields(rcfg):
+        if f.name != "image":
+            config.model[f.name] = getattr(rcfg, f.name)
+    if own:
+        config.model.image = stage1_config.model.copy_and_resolve_references()
+        del config.model.image["dav2_checkpoint"]
+    config.data.refiner_max_delta_m = rcfg.max_delta_m
+    config.data.refiner_max_delta_deg = rcfg.max_delta_deg
+    config.data.refiner_score_sigma_m = float(cfg.get("refiner_score_sigma_m", 0.5))
+    config.data.refiner_score_sigma_deg = float(cfg.get("refiner_score_sigma_deg", 20.0))
+    config.data.refiner_eval_seed = int(cfg.get("refiner_val_seed", 42))
+    config.loss.heatmap_sigma_m = float(cfg.get("refiner_dense_heatmap_sigma_m", 0.2))
+    config.loss.score_weight = float(cfg.get("refiner_score_loss_weight", 0.25))
+    experiment.data_config(config)  # validates
+    meta = {
+        "stage": 2, "converted_from": "official",
+        "source": {"refiner": os.path.abspath(path), "refiner_sha256": sha256(path),
+                   "config": os.path.abspath(refiner_yaml) if refiner_yaml else "checkpoint hyper_parameters"},
+        "image_branch": ("own copy (differs from stage 1's by max |diff| %.3g)" % image_diff if own
+                         else "shared with stage 1 (the refiner's copy is identical)" if has_copy
+                         else "shared with stage 1 (the checkpoint has no copy)"),
+        "image_branch_max_abs_diff": image_diff,
+        "ignored_keys": converted.ignored,
+        "stats": {"state_dict_keys": len(state_dict), "mapped_keys": len(state_dict) - len(converted.ignored),
+                  "ignored_keys": len(converted.ignored), "parameters": _count(converted.params)},
+    }
+    return config, {"params": converted.params, "batch_stats": converted.batch_stats}, meta
+
+
 def convert_official(stage1: str, official_config: str, out: str, dav2: str | None = None, overwrite: bool = False,
                      prefer_header: bool = False, dav2_overrides: bool = False,
-                     vit: ViTConfig = ViTConfig()) -> dict:
-    """Convert an official stage-1 checkpoint into the run directory ``out``; returns its ``meta``.
+                     vit: ViTConfig = ViTConfig(), refiner: str | None = None,
+                     refiner_config: str | None = None) -> dict:
+    """Convert an official stage-1 checkpoint (and with ``refiner`` its refiner) into the run
+    directory ``out``; returns its ``meta`` (a two-stage run: the refiner's, with the stage-1
+    meta under ``"stage1"``).
 
     ``vit`` is the backbone architecture (DA-V2 ViT-S for every official model; tests pass a
     tiny one).
@@ -541,8 +658,14 @@ def convert_official(stage1: str, official_config: str, out: str, dav2: str | No
         "coordinate_convention": model_cfg.coordinate_convention,
         "map_input_mode": model_cfg.map_input_mode,
     }
-    write_run_dir(out, config, {"params": params, "batch_stats": converted.batch_stats}, meta, overwrite)
-    return meta
+    variables = {"params": params, "batch_stats": converted.batch_stats}
+    if refiner is None:
+        write_run_dir(out, config, variables, meta, overwrite)
+        return meta
+    r_config, r_vars, r_meta = convert_refiner_checkpoint(refiner, refiner_config, config, params)
+    r_meta["stage1"] = meta
+    write_run_dir(out, r_config, r_vars, r_meta, overwrite, nested={STAGE1_SUBDIR: (config, variables, meta)})
+    return r_meta
 
 
 def _backbone_line(source: dict) -> str:
@@ -576,6 +699,16 @@ def summary_lines(meta: dict, config_out: str) -> list[str]:
     return lines
 
 
+def refiner_summary_lines(meta: dict) -> list[str]:
+    s = meta["stats"]
+    return [
+        f"refiner {os.path.basename(meta['source']['refiner'])}: {s['mapped_keys']} of {s['state_dict_keys']} keys "
+        f"mapped, {s['ignored_keys']} set aside (never read by the dense forward pass); "
+        f"{s['parameters']:,} parameters",
+        f"  image branch: {meta['image_branch']}",
+    ]
+
+
 @cli
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
@@ -591,12 +724,22 @@ def main(argv: list[str] | None = None) -> None:
                    help="replace the checkpoint's own backbone with --dav2")
     o.add_argument("--prefer-header", action="store_true",
                    help="where the YAML and the checkpoint's hyper_parameters disagree, use the checkpoint's")
+    o.add_argument("--refiner", metavar="CKPT", help="official refiner .ckpt (PoseLocalRefiner) for stage 2")
+    o.add_argument("--refiner-config", metavar="YAML",
+                   help="its configs/PoseLocalRefiner_*.yaml (default: the checkpoint's hyper_parameters)")
     o.add_argument("--out", required=True, metavar="DIR", help="run directory to write")
     o.add_argument("--overwrite", action="store_true", help="replace a non-empty DIR")
     args = p.parse_args(argv)
+    if args.refiner_config and not args.refiner:
+        p.error("--refiner-config needs --refiner")
     meta = convert_official(args.stage1, args.official_config, args.out, args.dav2, args.overwrite,
-                            args.prefer_header, args.dav2_overrides)
-    print("\n".join(summary_lines(meta, args.out)))
+                            args.prefer_header, args.dav2_overrides, refiner=args.refiner,
+                            refiner_config=args.refiner_config)
+    if args.refiner:
+        print("\n".join(summary_lines(meta["stage1"], os.path.join(args.out, STAGE1_SUBDIR))))
+        print("\n".join(refiner_summary_lines(meta)))
+    else:
+        print("\n".join(summary_lines(meta, args.out)))
     print(f"evaluate: python -m cf2loc_jax.evaluate --checkpoint {args.out} --split test "
           f"[--root DATASET_ROOT]")
 

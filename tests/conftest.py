@@ -72,3 +72,35 @@ def trained_run(tiny_dataset, tmp_path_factory):
     c = tiny_config(tiny_dataset, **{"train.max_steps": 6, "train.eval_every_steps": 3})
     result = train.train_and_evaluate(c, str(run), progress=False)
     return run, c, result
+
+
+def tiny_refiner_config(stage1_run, **overrides):
+    """A refiner config small enough to train in seconds on top of a tiny stage-1 run."""
+    c = experiment.refiner_base()
+    c.stage1_run = str(stage1_run)
+    c.data.batch_size = 4
+    c.data.num_workers = 0
+    c.model.feature_dim = 32
+    c.model.num_heads = 2
+    c.model.crop_out_size = 32
+    c.model.map_resnet_widths = (8, 16)
+    c.model.dropout = 0.0
+    c.optim.lr = 1e-3
+    c.optim.min_lr = 1e-3
+    c.train.epochs = 100
+    c.train.log_every_steps = 1
+    c.train.val_batch_size = 4
+    c.train.checkpoint_every_steps = 2
+    c.eval.batch_size = 4
+    return configlib.apply_overrides(c, [f"{k}={v}" for k, v in overrides.items()])
+
+
+@pytest.fixture(scope="session")
+def trained_refiner(trained_run, tmp_path_factory):
+    """A tiny refiner run on the tiny stage-1 run: 4 steps, validation at 2 and 4."""
+    from cf2loc_jax import train
+
+    run = tmp_path_factory.mktemp("refiner") / "tiny"
+    c = tiny_refiner_config(trained_run[0], **{"train.max_steps": 4, "train.eval_every_steps": 2})
+    result = train.train_and_evaluate(c, str(run), progress=False)
+    return run, c, result
