@@ -6,7 +6,7 @@ import argparse
 import functools
 import os
 import sys
-from typing import Callable, TypeVar
+from typing import Callable, Sequence, TypeVar
 
 F = TypeVar("F", bound=Callable[..., object])
 
@@ -24,6 +24,24 @@ class InputError(Exception):
         self.message = message
         super().__init__(f"{self.path}: {message}" if self.path else message)
 
+    def lines(self) -> list[str]:
+        """The problems, one line each (one here; several for :class:`InputErrors`)."""
+        return [str(self)]
+
+
+class InputErrors(InputError):
+    """Several independent problems found at once (a checker that lists them all); the CLIs
+    print one line each. ``errors`` keeps them; ``message`` is their lines joined."""
+
+    def __init__(self, errors: Sequence[InputError]):
+        if not errors:
+            raise ValueError("InputErrors needs at least one error")
+        self.errors = tuple(errors)
+        super().__init__("\n".join(str(e) for e in self.errors))
+
+    def lines(self) -> list[str]:
+        return [str(e) for e in self.errors]
+
 
 def cli(fn: F) -> F:
     """Wrap a CLI ``main``: an :class:`InputError` becomes ``error: ...`` on stderr, exit 2."""
@@ -33,7 +51,8 @@ def cli(fn: F) -> F:
         try:
             return fn(*args, **kwargs)
         except InputError as e:
-            print(f"error: {e}", file=sys.stderr)
+            for line in e.lines():
+                print(f"error: {line}", file=sys.stderr)
             sys.exit(EXIT_BAD_INPUT)
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)

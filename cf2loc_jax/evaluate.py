@@ -3,7 +3,8 @@
 Single-frame protocol (REFERENCE.md §4): every query image is localized on its own floorplan.
 Reports recall at 0.1 / 0.5 / 1 m and 1 m + 30 deg under both conventions (``<``: F3Loc,
 SemRayLoc; ``<=``: official CF2Loc), mean/median errors, best-of-N oracle recalls and the
-chance level (a uniformly random pose in the free space around the true poses). Writes
+chance level (a uniformly random pose in the free space: the rooms of each scene's floorplan JSON,
+else a flood fill of its raster; ``metrics.chance_level``). Writes
 ``predictions.jsonl`` (one line per query: scene, frame, predicted and true pose in pixels and
 metres, errors, the stage-1 modes), ``summary.json`` and ``results.md`` to ``--out``.
 """
@@ -17,7 +18,6 @@ import math
 import os
 from typing import Any, Iterator
 
-import cv2
 import jax
 import ml_collections
 import numpy as np
@@ -86,27 +86,6 @@ def run_stage1(model, variables, config: ml_collections.ConfigDict, dataset: Fra
     return Predictions(**{k: np.concatenate(v) for k, v in out.items()})
 
 
-def chance_level(dataset: FrameDataset, frame_ids: np.ndarray, seed: int = 0) -> dict[str, float]:
-    """Recall (percent, ``<=``) of uniformly random poses in the free space around the true poses:
-    the white connected components of each scene's gray map that contain a true position."""
-    hit, hit30 = [], []
-    by_scene: dict[int, list[int]] = {}
-    for i in frame_ids:
-        by_scene.setdefault(dataset.locate(int(i))[0], []).append(int(i))
-    for s, ids in by_scene.items():
-        gray = dataset.maps(s, "gray")
-        poses = np.stack([dataset.pose(i) for i in ids])
-        _, comp = cv2.connectedComponents((gray == 255).astype(np.uint8), connectivity=4)
-        r = np.clip(poses[:, 1].astype(int), 0, gray.shape[0] - 1)
-        c = np.clip(poses[:, 0].astype(int), 0, gray.shape[1] - 1)
-        labels = {int(v) for v in comp[r, c] if v > 0}
-        free = np.isin(comp, list(labels)) if labels else gray == 255
-        h, h30 = metrics.random_pose_hits(free, poses, dataset.scenes[s].resolution, seed=seed + s)
-        hit.append(h), hit30.append(h30)
-    return {"recall_le_1m": 100.0 * float(np.mean(np.concatenate(hit))),
-            "recall_le_1m_30deg": 100.0 * float(np.mean(np.concatenate(hit30)))}
-
-
 def prediction_records(dataset: FrameDataset, p: Predictions) -> Iterator[dict]:
     xy, th = metrics.pose_errors(p.pose, p.true, p.resolution)
     for i in range(len(p.frame_ids)):
@@ -127,7 +106,7 @@ def summarize(dataset: FrameDataset, p: Predictions, seed: int = 0) -> dict[str,
     xy, th = metrics.pose_errors(p.pose, p.true, p.resolution)
     stage1 = metrics.summary(xy, th)
     stage1.update(metrics.oracle_recalls(p.particles, p.true, p.resolution))
-    return {"stage1": stage1, "chance": chance_level(dataset, p.frame_ids, seed)}
+    return {"stage1": stage1, "chance": metrics.chance_level(dataset, p.frame_ids, seed)}
 
 
 def results_markdown(summary: dict, title: str) -> str:
@@ -137,7 +116,8 @@ def results_markdown(summary: dict, title: str) -> str:
     lines = [f"# {title}", "", "Official convention (error <= threshold), %:", "", metrics.table(rows, "le"), "",
              "F3Loc / SemRayLoc convention (error < threshold), %:", "", metrics.table(rows, "lt"), "",
              f"Chance level (uniform random pose in free space): {summary['chance']['recall_le_1m']:.1f}% at 1 m, "
-             f"{summary['chance']['recall_le_1m_30deg']:.1f}% at 1 m + 30°.", "",
+             f"{summary['chance']['recall_le_1m_30deg']:.1f}% at 1 m + 30° "
+             f"(free space: {summary['chance']['free_space']}).", "",
              f"Median error {s1['median_xy_m']:.2f} m / {s1['median_theta_deg']:.1f}°; "
              f"best-of-{n} oracle at 1 m: {s1[f'best_of_{n}_le_1m']:.1f}%.", ""]
     return "\n".join(lines)

@@ -44,10 +44,18 @@ A floorplan file is one JSON object (also accepted: an object with the floorplan
                                        #   where a camera may stand ("label" optional)
     }
 
-:meth:`Floorplan.validate` rejects (with :class:`~cf2loc_jax.errors.InputError`): a
-non-positive resolution, malformed arrays, zero-length segments, geometry outside the raster,
-rooms with fewer than 3 vertices, zero area or self-intersections, a door or window that does
-not lie on a wall, and a plan without free space. ``docs/floorplan_schema.md`` has an example.
+:meth:`Floorplan.validate` rejects (with :class:`~cf2loc_jax.errors.InputError`, listing every
+problem): a non-positive resolution, malformed arrays, zero-length segments, geometry outside the
+raster, rooms with fewer than 3 vertices, self-intersections or below ``min_room_area_m2`` (1 m²),
+a door or window that is not on a wall (told apart: an end overhanging its wall, a door over an
+opening with no wall, a door covering its whole wall piece, a door off the wall line), walls that
+run through a doorway (doors must be gaps) and a plan without free space; it warns about rooms
+open to the outside. :mod:`cf2loc_jax.floorplan_check` holds these checks and the repairs
+(``python -m cf2loc_jax.floorplan check PLAN.json [--fix --out FIXED.json]``).
+``docs/floorplan_schema.md`` has an example.
+
+Chance level: :func:`camera_free_space` is the free space a camera may stand in for a dataset's
+map: the plan's rooms when the scene folder has a floorplan JSON, else a raster fallback.
 """
 
 from __future__ import annotations
@@ -56,13 +64,16 @@ import dataclasses
 import json
 import math
 import os
+import logging
 import tempfile
 from typing import Any, Sequence
 
 import cv2
 import numpy as np
 
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.errors import InputError, InputErrors
+
+log = logging.getLogger(__name__)
 
 FORMAT_NAME = "cf2loc-floorplan"
 FORMAT_VERSION = 1
@@ -71,6 +82,10 @@ S3D_RESOLUTION = 0.02  # m/px of Structured3D's (F3Loc) map.png
 DEFAULT_MARGIN_M = 0.5  # F3Loc's map bounds reserve 0.5 m around the geometry
 MAX_RASTER_PX = 20000  # refuse rasters whose side exceeds this (a resolution typo)
 MIN_SEGMENT_M = 1e-4  # shorter walls/doors/windows count as zero-length
+JSON_DECIMALS = 6  # to_json rounds coordinates to micrometres
+# Tolerance checks allow this much more, so that a plan exactly at a tolerance passes in memory and
+# after the JSON's rounding alike (each rounded coordinate moves by up to 0.5e-6 m).
+ROUNDING_SLACK_M = 10.0 ** -(JSON_DECIMALS - 1)
 
 # SemRayLoc draws with matplotlib's default 1.5 pt lines (3 pt for doors) at 1000 dpi on a
 # 0.005 m/px canvas: 1.5 / 72 * 1000 px * 0.005 m/px = 0.104 m.
@@ -185,24 +200,14 @@ class Floorplan:
         h = int(math.ceil(self.height_m / resolution - 1e-9))
         return dataclasses.replace(self, resolution=resolution, width_px=w, height_px=h)
 
-    def with_door_gaps(self, tol_m: float | None = None) -> "Floorplan":
+    def with_door_gaps(self, tol_m: float | None = None, on_covered: str = "error") -> "Floorplan":
         """Cut every wall that a door lies along, so that the door becomes a gap (S3D style).
 
-        For plans drawn with continuous walls through the doorways. A wall is cut where a door
-        segment is parallel to it (within 2 deg) and within ``tol_m`` of its line (default:
-        half the wall thickness plus one pixel).
+        For plans drawn with continuous walls through the doorways; :func:`cut_door_gaps` says
+        how. A wall lying entirely under a door raises :class:`InputError` unless
+        ``on_covered="remove"`` (then it is removed; ``cut_door_gaps`` lists what changed).
         """
-        tol = self.wall_thickness / 2 + self.resolution if tol_m is None else tol_m
-        walls = [w for w in self.walls]
-        for door in self.doors:
-            cut = [piece for w in walls for piece in _subtract_segment(w, door, tol)]
-            if len(cut) != len(walls) and self.wall_thickness > 0:
-                # Close the wall body across its thickness at both jambs, as S3D's door
-                # polygon's short edges do.
-                box = opening_boxes(door[None], self.wall_thickness)[0]
-                cut += [box[[0, 3]], box[[1, 2]]]
-            walls = cut
-        return dataclasses.replace(self, walls=np.asarray(walls).reshape(-1, 2, 2))
+        return cut_door_gaps(self, tol_m, on_covered)[0]
 
     # ---------------------------------------------------------------- JSON
 
@@ -303,62 +308,29 @@ class Floorplan:
 
     # ---------------------------------------------------------------- checks
 
-    def validate(self, path: str | os.PathLike | None = None) -> "Floorplan":
-        """Raise :class:`InputError` naming the first problem; return ``self`` when valid."""
-        p = None if path is None else os.fspath(path)
-        res = self.resolution
-        if not (math.isfinite(res) and res > 0):
-            raise InputError(f"resolution must be a positive number, got {res}", p)
-        if not (1 <= self.width_px <= MAX_RASTER_PX and 1 <= self.height_px <= MAX_RASTER_PX):
-            raise InputError(
-                f"raster of {self.width_px} x {self.height_px} px is outside 1..{MAX_RASTER_PX} px "
-                f"(resolution {res} m/px)", p)
-        if not (math.isfinite(self.wall_thickness) and self.wall_thickness >= 0):
-            raise InputError(f"wall_thickness must be >= 0, got {self.wall_thickness}", p)
-        if len(self.walls) == 0:
-            raise InputError("no walls", p)
-        extent = np.array([self.width_m, self.height_m])
-        for kind, segs in (("wall", self.walls), ("door", self.doors), ("window", self.windows)):
-            for i, s in enumerate(segs):
-                if not np.all(np.isfinite(s)):
-                    raise InputError(f"{kind} {i} has a non-finite coordinate", p)
-                if np.hypot(*(s[1] - s[0])) < MIN_SEGMENT_M:
-                    raise InputError(f"{kind} {i} has zero length at {_fmt(s[0])}", p)
-                if np.any(s < 0) or np.any(s > extent):
-                    raise InputError(
-                        f"{kind} {i} {_fmt(s[0])}-{_fmt(s[1])} lies outside the "
-                        f"{extent[0]:.2f} x {extent[1]:.2f} m raster", p)
-        if self.room_labels and len(self.room_labels) != len(self.rooms):
-            raise InputError(f"{len(self.room_labels)} room labels for {len(self.rooms)} rooms", p)
-        if not self.rooms:
-            raise InputError("no free space: the floorplan has no rooms", p)
-        for i, poly in enumerate(self.rooms):
-            name = f"room {i}" + (f" ({self.room_labels[i]})" if self.room_labels and self.room_labels[i] else "")
-            if poly.ndim != 2 or poly.shape[0] < 3 or poly.shape[1] != 2:
-                raise InputError(f"{name} needs at least 3 vertices", p)
-            if not np.all(np.isfinite(poly)):
-                raise InputError(f"{name} has a non-finite coordinate", p)
-            if np.any(poly < 0) or np.any(poly > extent):
-                raise InputError(f"{name} lies outside the {extent[0]:.2f} x {extent[1]:.2f} m raster", p)
-            if np.any(np.hypot(*(np.roll(poly, -1, axis=0) - poly).T) < MIN_SEGMENT_M):
-                raise InputError(f"{name} repeats a vertex", p)
-            bad = polygon_self_intersection(poly)
-            if bad is not None:
-                raise InputError(f"{name} is self-intersecting (edges {bad[0]} and {bad[1]})", p)
-            if abs(polygon_area(poly)) < 1e-6:
-                raise InputError(f"{name} has zero area", p)
-        tol = self.wall_thickness / 2 + max(2 * res, 0.02)
-        for kind, segs in (("door", self.doors), ("window", self.windows)):
-            for i, s in enumerate(segs):
-                if not _on_wall(s, self.walls, tol):
-                    raise InputError(f"{kind} {i} {_fmt(s[0])}-{_fmt(s[1])} is not on a wall", p)
-        if not np.any(free_mask(self)):
-            raise InputError("no free space: the rooms cover no pixel that is not a wall", p)
+    def validate(self, path: str | os.PathLike | None = None, config: Any = None, warn: bool = True) -> "Floorplan":
+        """Raise :class:`InputError` (:class:`InputErrors` when there are several) naming every
+        problem that :func:`cf2loc_jax.floorplan_check.find_problems` finds; log its warnings
+        (rooms open to the outside) unless ``warn`` is false. Returns ``self`` when valid.
+        ``config`` is a :class:`~cf2loc_jax.floorplan_check.CheckConfig` (default: its defaults,
+        e.g. rooms of at least 1 m²)."""
+        from cf2loc_jax import floorplan_check  # the checker builds on this module
+
+        found = floorplan_check.find_problems(self, config or floorplan_check.CheckConfig())
+        bad = [InputError(f.text(), path) for f in found if f.severity == floorplan_check.ERROR]
+        if warn:
+            for f in found:
+                if f.severity != floorplan_check.ERROR:
+                    log.warning("warning: %s%s", f"{os.fspath(path)}: " if path is not None else "", f.text())
+        if len(bad) == 1:
+            raise bad[0]
+        if bad:
+            raise InputErrors(bad)
         return self
 
 
 def _round(arr: Any) -> list:
-    return np.round(np.asarray(arr, dtype=np.float64), 6).tolist()
+    return np.round(np.asarray(arr, dtype=np.float64), JSON_DECIMALS).tolist()
 
 
 def _fmt(pt: np.ndarray) -> str:
@@ -433,43 +405,82 @@ def point_segment_distance(pt: np.ndarray, seg: np.ndarray) -> float:
     return float(np.hypot(*(pt - (seg[0] + t * d))))
 
 
-def _on_wall(s: np.ndarray, walls: np.ndarray, tol: float) -> bool:
-    """Both ends within ``tol`` of a wall and a parallel wall within ``tol`` of the line."""
-    if not all(min(point_segment_distance(e, w) for w in walls) <= tol for e in s):
-        return False
-    d = s[1] - s[0]
-    d = d / np.hypot(*d)
-    mid = 0.5 * (s[0] + s[1])
-    for w in walls:
-        e = w[1] - w[0]
-        e = e / np.hypot(*e)
-        if abs(_cross(d, e)) < math.sin(math.radians(5)):
-            off = abs(_cross(e, mid - w[0]))  # distance of the midpoint to the wall's line
-            # The wall must reach along the opening: overlap or abut within tol.
-            t = sorted(float(np.dot(x - w[0], e)) for x in s)
-            if off <= tol and t[0] <= np.hypot(*(w[1] - w[0])) + tol and t[1] >= -tol:
-                return True
-    return False
-
-
-def _subtract_segment(wall: np.ndarray, door: np.ndarray, tol: float) -> list[np.ndarray]:
-    """``wall`` minus the stretch covered by ``door`` when they are collinear within ``tol``."""
+def _subtract_segment(wall: np.ndarray, door: np.ndarray, tol: float) -> tuple[list[np.ndarray], float]:
+    """``wall`` minus the stretch covered by ``door`` when they are collinear within ``tol``,
+    and the length removed. A zero-length wall or door is returned untouched."""
     e = wall[1] - wall[0]
     length = float(np.hypot(*e))
-    e = e / length
     d = door[1] - door[0]
-    if abs(_cross(e, d / np.hypot(*d))) > math.sin(math.radians(2)):
-        return [wall]
+    door_len = float(np.hypot(*d))
+    if length < MIN_SEGMENT_M or door_len < MIN_SEGMENT_M:
+        return [wall], 0.0
+    e = e / length
+    if abs(_cross(e, d / door_len)) > math.sin(math.radians(2)):
+        return [wall], 0.0
     if max(abs(_cross(e, x - wall[0])) for x in door) > tol:
-        return [wall]
+        return [wall], 0.0
     t0, t1 = sorted(float(np.dot(x - wall[0], e)) for x in door)
-    if t1 <= 0 or t0 >= length:
-        return [wall]
+    removed = min(t1, length) - max(t0, 0.0)
+    if removed <= MIN_SEGMENT_M:
+        return [wall], 0.0
     pieces = []
     for a, b in ((0.0, t0), (t1, length)):
         if b - a > MIN_SEGMENT_M:
             pieces.append(np.stack([wall[0] + a * e, wall[0] + b * e]))
-    return pieces
+    return pieces, removed
+
+
+COVERED_ACTIONS = ("error", "remove")
+
+
+def cut_door_gaps(fp: Floorplan, tol_m: float | None = None, on_covered: str = "error") -> tuple[Floorplan, list[str]]:
+    """``fp`` with a gap cut for every door, and one line per change.
+
+    A wall is cut where a door segment is parallel to it (within 2 deg) and within ``tol_m`` of
+    its line (default: half the wall thickness plus one pixel); with a wall thickness the wall
+    body is closed across it at both jambs, as S3D's door polygons' short edges do (unless a
+    wall already closes it there). Zero-length doors cut nothing and zero-length walls are kept
+    (the checker reports both). A wall entirely under a door raises :class:`InputError`
+    (``on_covered="error"``) or is removed and listed (``"remove"``): nothing disappears silently.
+    """
+    if on_covered not in COVERED_ACTIONS:
+        raise ValueError(f"on_covered must be one of {COVERED_ACTIONS}, got {on_covered!r}")
+    tol = fp.wall_thickness / 2 + fp.resolution if tol_m is None else tol_m
+    walls: list[tuple[np.ndarray, int]] = [(w, i) for i, w in enumerate(fp.walls)]
+    changes: list[str] = []
+    for di, door in enumerate(fp.doors):
+        if not np.all(np.isfinite(door)) or np.hypot(*(door[1] - door[0])) < MIN_SEGMENT_M:
+            continue
+        cut, cut_any = [], False
+        for w, src in walls:
+            pieces, removed = _subtract_segment(w, door, tol)
+            if removed > 0:
+                cut_any = True
+                if pieces:
+                    changes.append(f"cut door {di}'s gap ({removed:.3f} m) out of wall {src}")
+                elif on_covered == "error":
+                    raise InputError(f"wall {src} ({np.hypot(*(w[1] - w[0])):.3f} m) lies entirely under door {di}: "
+                                     "cutting the door's gap would delete it (python -m cf2loc_jax.floorplan "
+                                     "check PLAN --fix --out FIXED removes it and says so)")
+                else:
+                    changes.append(f"removed wall {src} ({np.hypot(*(w[1] - w[0])):.3f} m): it lies entirely "
+                                   f"under door {di}")
+            cut += [(p, src) for p in pieces]
+        if cut_any and fp.wall_thickness > 0:
+            box = opening_boxes(door[None], fp.wall_thickness)[0]
+            for jamb in (box[[0, 3]], box[[1, 2]]):
+                if not any(_same_segment(jamb, w, fp.resolution) for w, _ in cut):
+                    cut.append((jamb, -1))
+                    changes.append(f"closed the {fp.wall_thickness:.3f} m wall body at door {di}'s jamb "
+                                   f"{_fmt(0.5 * (jamb[0] + jamb[1]))}")
+        walls = cut
+    out = dataclasses.replace(fp, walls=np.asarray([w for w, _ in walls]).reshape(-1, 2, 2))
+    return out, changes
+
+
+def _same_segment(a: np.ndarray, b: np.ndarray, tol: float) -> bool:
+    """Whether segments ``a`` and ``b`` have the same ends (either order) within ``tol``."""
+    return bool(np.all(np.hypot(*(a - b).T) <= tol) or np.all(np.hypot(*(a - b[::-1]).T) <= tol))
 
 
 # --------------------------------------------------------------------------- rasters
@@ -760,3 +771,58 @@ def crop_grid_local_m(n: int, size_m: float = CROP_SIZE_M) -> np.ndarray:
     g = (np.arange(n, dtype=np.float64) + 0.5) / n * 2.0 - 1.0
     gy, gx = np.meshgrid(g, g, indexing="ij")
     return np.stack([-gy.ravel(), gx.ravel()], axis=-1) * (size_m / 2.0)
+
+
+# --------------------------------------------------------------------------- free space of a scene
+
+SCENE_PLAN_FILES = ("floorplan.json", "scene.json")  # a scene folder's vector plan, when it has one
+FREE_SPACE_ROOMS = "rooms of the floorplan JSON"
+FREE_SPACE_FLOOD = "flood fill of the raster from the true poses (no floorplan JSON)"
+
+
+def scene_plan_path(scene_dir: str | os.PathLike) -> str | None:
+    """The floorplan JSON of a scene folder (``SCENE_PLAN_FILES``, first found), or ``None``."""
+    for name in SCENE_PLAN_FILES:
+        path = os.path.join(scene_dir, name)
+        if os.path.isfile(path):
+            return path
+    return None
+
+
+def flood_free_space(gray: np.ndarray, true_px: np.ndarray) -> np.ndarray:
+    """bool ``[H, W]``: the white 4-connected regions of a gray map that hold a true position
+    (all white pixels when none does). Leaks wherever the walls have a hole."""
+    _, comp = cv2.connectedComponents((gray == 255).astype(np.uint8), connectivity=4)
+    r = np.clip(true_px[:, 1].astype(int), 0, gray.shape[0] - 1)
+    c = np.clip(true_px[:, 0].astype(int), 0, gray.shape[1] - 1)
+    labels = sorted({int(v) for v in comp[r, c] if v > 0})
+    return np.isin(comp, labels) if labels else gray == 255
+
+
+def camera_free_space(gray: np.ndarray, resolution: float, true_px: np.ndarray,
+                      plan_path: str | None = None) -> tuple[np.ndarray, str]:
+    """bool ``[H, W]`` free space a camera may stand in on a dataset map, and where it came from.
+
+    With ``plan_path`` (a floorplan JSON of this map): the pixels inside its rooms that are not
+    wall (:data:`FREE_SPACE_ROOMS`), independent of how the walls close. Without one (raster-only
+    datasets: Structured3D, ZInD) :func:`flood_free_space` of the gray map
+    (:data:`FREE_SPACE_FLOOD`), which grows past any hole in the walls.
+    """
+    h, w = gray.shape[:2]
+    if plan_path is not None:
+        fp = Floorplan.from_json(plan_path, validate=False)
+        fp = fp.with_resolution(resolution) if not math.isclose(fp.resolution, resolution) else fp
+        if (fp.height_px, fp.width_px) != (h, w):
+            raise InputError(f"the floorplan is {fp.width_px} x {fp.height_px} px at {resolution} m/px, "
+                             f"its map {w} x {h} px", plan_path)
+        rooms = [r for r in fp.rooms if r.ndim == 2 and len(r) >= 3 and np.all(np.isfinite(r))]
+        return polygon_mask(rooms, resolution, h, w) & (gray == 255), FREE_SPACE_ROOMS
+    return flood_free_space(gray, true_px), FREE_SPACE_FLOOD
+
+
+if __name__ == "__main__":  # python -m cf2loc_jax.floorplan check PLAN.json [--fix --out FIXED.json]
+    import sys
+
+    from cf2loc_jax.floorplan_check import main
+
+    sys.exit(main())

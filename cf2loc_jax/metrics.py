@@ -9,15 +9,16 @@ oracle recalls over the first N particles follow the official evaluation.
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
-from cf2loc_jax import geometry
+from cf2loc_jax import floorplan, geometry
 
 DISTANCE_THRESHOLDS_M = (0.1, 0.5, 1.0)
 JOINT_THRESHOLD = (1.0, 30.0)  # metres, degrees
 ORACLE_COUNTS = (8, 32, 64)
+CHANCE_SAMPLES = 512  # random poses per query for the chance level
 
 
 def pose_errors(pred_px: np.ndarray, true_px: np.ndarray, resolution) -> tuple[np.ndarray, np.ndarray]:
@@ -89,7 +90,7 @@ def table(rows: Mapping[str, Mapping[str, float]], op: str = "le") -> str:
     return "\n".join(lines)
 
 
-def random_pose_hits(free_mask: np.ndarray, true_px: np.ndarray, resolution: float, samples: int = 512,
+def random_pose_hits(free_mask: np.ndarray, true_px: np.ndarray, resolution: float, samples: int = CHANCE_SAMPLES,
                      seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Chance level: per query, the fraction of uniformly random free-space poses within 1 m
     (and within 1 m + 30 deg). ``free_mask`` is ``[H, W]`` bool, ``true_px`` ``[N, 3]``."""
@@ -100,3 +101,26 @@ def random_pose_hits(free_mask: np.ndarray, true_px: np.ndarray, resolution: flo
     xy, th = pose_errors(rand[None], np.asarray(true_px)[:, None], resolution)
     d, a = JOINT_THRESHOLD
     return np.mean(xy <= d, -1), np.mean((xy <= d) & (th <= a), -1)
+
+
+def chance_level(dataset: Any, frame_ids: np.ndarray, seed: int = 0) -> dict[str, Any]:
+    """Recall (percent, ``<=``) of uniformly random poses in the free space a camera may stand in,
+    and ``free_space``: where that space came from (:func:`cf2loc_jax.floorplan.camera_free_space`:
+    the rooms of each scene's floorplan JSON, else a flood fill of the raster from the true poses),
+    with the scene count per source. ``dataset`` is a :class:`~cf2loc_jax.data.layouts.FrameDataset`."""
+    hit, hit30 = [], []
+    by_scene: dict[int, list[int]] = {}
+    for i in frame_ids:
+        by_scene.setdefault(dataset.locate(int(i))[0], []).append(int(i))
+    sources: dict[str, int] = {}
+    for s, ids in by_scene.items():
+        scene = dataset.scenes[s]
+        poses = np.stack([dataset.pose(i) for i in ids])
+        free, source = floorplan.camera_free_space(dataset.maps(s, "gray"), scene.resolution, poses,
+                                                   floorplan.scene_plan_path(scene.dir))
+        sources[source] = sources.get(source, 0) + 1
+        h, h30 = random_pose_hits(free, poses, scene.resolution, seed=seed + s)
+        hit.append(h), hit30.append(h30)
+    return {"recall_le_1m": 100.0 * float(np.mean(np.concatenate(hit))),
+            "recall_le_1m_30deg": 100.0 * float(np.mean(np.concatenate(hit30))),
+            "free_space": "; ".join(f"{k} ({n} scene{'s' * (n != 1)})" for k, n in sorted(sources.items()))}

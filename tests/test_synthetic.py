@@ -17,6 +17,7 @@ from cf2loc_jax import rays
 from cf2loc_jax.synthetic import houses as H
 from cf2loc_jax.synthetic import render as R
 from cf2loc_jax.synthetic import writer as W
+from cf2loc_jax.errors import InputError
 from cf2loc_jax.synthetic.poses import PoseConfig, sample_poses, valid_positions
 
 TINY = R.Camera(height_px=48, width_px=80)
@@ -324,7 +325,7 @@ def test_images_are_not_blank(dataset):
 
 
 def test_same_seed_same_bytes_for_any_worker_count(tmp_path):
-    spec = _spec(scenes=2, views_per_scene=2, seed=9)
+    spec = _spec(scenes=2, views_per_scene=2, seed=9, val_fraction=0.0)
     a, b = tmp_path / "a", tmp_path / "b"
     W.write_dataset(a, spec, workers=1, progress=False)
     W.write_dataset(b, spec, workers=2, progress=False)
@@ -341,7 +342,23 @@ def test_split_fractions():
     s = W.split_scenes(3500, W.S3D_VAL_FRACTION, W.S3D_TEST_FRACTION)
     assert (len(s["train"]), len(s["val"]), len(s["test"])) == (3000, 250, 250)
     assert s["val"][0] == "scene_03000" and s["test"][0] == "scene_03250"
-    assert [len(W.split_scenes(n, 0.07, 0.07)[k]) for n in (1, 2) for k in ("train", "val", "test")] == [1, 0, 0, 1, 0, 1]
+    # Small counts: test first, then val; a split left empty although its share is positive is
+    # refused by the spec (not silently dropped), and test 1.0 takes every scene.
+    assert [len(W.split_scenes(n, 0.07, 0.07)[k]) for n in (1, 2, 3) for k in ("train", "val", "test")] == \
+        [0, 0, 1, 0, 1, 1, 1, 1, 1]
+    assert W.split_scenes(3, 0.0, 1.0) == {"train": [], "val": [], "test": [W.scene_name(i) for i in range(3)]}
+    s = W.split_scenes(3, 0.5, 0.5)  # rounding never hands out more scenes than there are
+    assert sum(len(v) for v in s.values()) == 3 and len(set(sum(s.values(), []))) == 3
+    for n, vf, tf, empty in ((1, 0.07, 0.07, "train"), (2, 0.07, 0.07, "train"), (1, 0.0, 0.3, "train"),
+                             (2, 0.0, 0.3, None), (1, 0.0, 1.0, None), (4, 0.5, 0.5, None)):
+        spec = _spec(scenes=n, val_fraction=vf, test_fraction=tf)
+        if empty is None:
+            spec.check()
+        else:
+            with pytest.raises(InputError, match=f"the {empty}"):
+                spec.check()
+    with pytest.raises(InputError, match="at most 1"):
+        _spec(val_fraction=0.5, test_fraction=0.6).check()
 
 
 # --------------------------------------------------------------------------- CLI and bad input
@@ -355,7 +372,7 @@ def _cli(*args):
 def test_cli_writes_a_dataset_and_refuses_to_clobber(tmp_path):
     out = tmp_path / "runs" / "cli"  # parents are created, as for a fresh clone's runs/
     args = ["--out", str(out), "--scenes", "1", "--views-per-scene", "2", "--image-size", "32", "48",
-            "--preset", "small", "--no-progress"]
+            "--preset", "small", "--no-progress", "--val-fraction", "0", "--test-fraction", "0"]
     r = _cli(*args)
     assert r.returncode == 0, r.stderr
     assert "wrote 2 images" in r.stdout
@@ -370,11 +387,14 @@ def test_cli_writes_a_dataset_and_refuses_to_clobber(tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["--scenes", "0"], "--scenes"),
-    (["--scenes", "1", "--image-size", "360"], "image-size"),
-    (["--scenes", "1", "--preset", "huge"], "invalid choice"),
-    (["--scenes", "1", "--min-rooms", "5", "--max-rooms", "3"], "min_rooms"),
-    (["--scenes", "1", "--workers", "0"], "--workers"),
-    (["--scenes", "1", "--symmetric-share", "1.5"], "symmetric_share"),
+    (["--scenes", "1", "--test-fraction", "0.3"], "without a scene"),
+    (["--scenes", "3", "--test-fraction", "1.5"], "[0, 1]"),
+    ([], "--scenes is required"),
+    (["--scenes", "3", "--image-size", "360"], "image-size"),
+    (["--scenes", "3", "--preset", "huge"], "invalid choice"),
+    (["--scenes", "3", "--min-rooms", "5", "--max-rooms", "3"], "min_rooms"),
+    (["--scenes", "3", "--workers", "0"], "--workers"),
+    (["--scenes", "3", "--symmetric-share", "1.5"], "symmetric_share"),
 ])
 def test_cli_bad_values_exit_2_with_one_line(tmp_path, args, message):
     out = tmp_path / "bad"
@@ -384,28 +404,70 @@ def test_cli_bad_values_exit_2_with_one_line(tmp_path, args, message):
     assert not out.exists() and os.listdir(tmp_path) == []
 
 
-def test_cli_user_floorplan(tmp_path):
-    plan = tmp_path / "plan.json"
-    two_room_plan().with_resolution(0.01).to_json(plan)
+def test_cli_user_floorplans_one_scene_per_plan(tmp_path):
+    """Plans from files and a folder, one scene each in order, split by plan; a test set of all."""
+    folder = tmp_path / "plans"
+    folder.mkdir()
+    two_room_plan().with_resolution(0.01).to_json(folder / "a.json")
+    d = two_room_plan().to_dict()
+    d["windows"] = []
+    (folder / "b.json").write_text(json.dumps(d))
+    single = tmp_path / "c.json"
+    two_room_plan().to_json(single)
     out = tmp_path / "mine"
-    r = _cli("--out", str(out), "--scenes", "2", "--views-per-scene", "2", "--image-size", "32", "48",
-             "--floorplan", str(plan), "--no-progress")
+    r = _cli("--out", str(out), "--views-per-scene", "2", "--image-size", "32", "48", "--floorplan", str(folder),
+             str(single), "--val-fraction", "0", "--test-fraction", "1", "--no-progress")
     assert r.returncode == 0, r.stderr
-    fp = F.Floorplan.from_json(out / "scene_00001" / "scene.json")
-    assert fp.resolution == 0.02 and len(fp.rooms) == 2
-    a, b = (json.loads((out / s / "scene.json").read_text())["appearance"]["wall"] for s in _scenes(out))
+    assert "wrote 6 images in 3 scenes" in r.stdout and "test 3" in r.stdout
+    split = yaml.safe_load((out / "split.yaml").read_text())
+    assert split == {"train": [], "val": [], "test": _scenes(out)}
+    plans = [json.loads((out / s / "scene.json").read_text())["generator"]["floorplan"] for s in _scenes(out)]
+    assert plans == [str(folder / "a.json"), str(folder / "b.json"), str(single)]
+    fp = F.Floorplan.from_json(out / "scene_00000" / "scene.json")
+    assert fp.resolution == 0.02 and len(fp.rooms) == 2  # the 0.01 m/px plan on map.png's raster
+    assert len(F.Floorplan.from_json(out / "scene_00001" / "scene.json").windows) == 0
+    a, b = (json.loads((out / s / "scene.json").read_text())["appearance"]["wall"] for s in _scenes(out)[:2])
     assert a != b  # each scene its own materials
-    d = json.loads(plan.read_text())
+    # --scenes must match the plans; a train/val/test split over 3 plans gives each one.
+    r = _cli("--out", str(tmp_path / "x"), "--scenes", "2", "--views-per-scene", "1", "--floorplan", str(folder),
+             str(single))
+    assert r.returncode == 2 and "does not match the 3 floorplans" in r.stderr and not (tmp_path / "x").exists()
+    r = _cli("--out", str(tmp_path / "y"), "--views-per-scene", "1", "--image-size", "32", "48", "--floorplan",
+             str(folder), str(single), "--val-fraction", "0.3", "--test-fraction", "0.3", "--no-progress")
+    assert r.returncode == 0 and "(train 1, val 1, test 1)" in r.stdout, r.stderr
+
+
+def test_cli_bad_floorplans_list_every_problem(tmp_path):
+    good = tmp_path / "good.json"
+    two_room_plan().to_json(good)
+    d = json.loads(good.read_text())
     d["rooms"][0]["polygon"] = [[1, 1], [3, 3], [3, 1], [1, 3]]
-    plan.write_text(json.dumps(d))
-    r = _cli("--out", str(tmp_path / "bad"), "--scenes", "1", "--views-per-scene", "1", "--floorplan", str(plan))
-    assert r.returncode == 2 and "self-intersecting" in r.stderr and str(plan) in r.stderr
-    assert r.stderr.count("\n") == 1 and not (tmp_path / "bad").exists()
+    d["doors"].append([[2.0, 2.0], [2.0, 2.8]])  # in the middle of a room
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(d))
+    d = json.loads(good.read_text())
+    d["rooms"].append({"polygon": [[1, 1], [1.5, 1], [1.5, 1.5]]})
+    small = tmp_path / "small.json"
+    small.write_text(json.dumps(d))
+    r = _cli("--out", str(tmp_path / "out"), "--views-per-scene", "1", "--floorplan", str(good), str(bad), str(small),
+             "--test-fraction", "1", "--val-fraction", "0")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    lines = r.stderr.splitlines()
+    assert len(lines) == 3 and all(line.startswith("error: ") for line in lines)
+    assert str(bad) in lines[0] and "not on a wall" in lines[0] and "[no-wall]" in lines[0]
+    assert str(bad) in lines[1] and "self-intersecting" in lines[1]
+    assert str(small) in lines[2] and "room-too-small" in lines[2]
+    assert not (tmp_path / "out").exists()
+    r = _cli("--out", str(tmp_path / "out"), "--views-per-scene", "1", "--floorplan", str(tmp_path / "missing"))
+    assert r.returncode == 2 and "no such floorplan" in r.stderr and r.stderr.count("\n") == 1
+    (tmp_path / "empty").mkdir()
+    r = _cli("--out", str(tmp_path / "out"), "--views-per-scene", "1", "--floorplan", str(tmp_path / "empty"))
+    assert r.returncode == 2 and "no floorplan *.json" in r.stderr
 
 
 def test_out_path_that_is_a_file(tmp_path):
     (tmp_path / "f").write_text("x")
-    r = _cli("--out", str(tmp_path / "f"), "--scenes", "1", "--views-per-scene", "1")
+    r = _cli("--out", str(tmp_path / "f"), "--scenes", "3", "--views-per-scene", "1")
     assert r.returncode == 2 and "not a folder" in r.stderr
 
 
@@ -415,5 +477,6 @@ def test_failed_run_leaves_nothing_behind(tmp_path, monkeypatch):
 
     monkeypatch.setattr(W, "write_scene", boom)
     with pytest.raises(RuntimeError):
-        W.write_dataset(tmp_path / "x", _spec(scenes=1, views_per_scene=1), progress=False)
+        W.write_dataset(tmp_path / "x", _spec(scenes=1, views_per_scene=1, val_fraction=0.0, test_fraction=0.0),
+                        progress=False)
     assert os.listdir(tmp_path) == []

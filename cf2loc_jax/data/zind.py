@@ -448,7 +448,7 @@ def to_floorplan(
     ext = np.where(ok[:, None], d / np.where(ok[:, None], n, 1.0), 0.0) * (wall_thickness_m / 2.0)
     gaps = np.stack([gaps[:, 0] - ext, gaps[:, 1] + ext], axis=1)[ok]
     cut = fplan.Floorplan(walls=walls, rooms=tuple(rooms), resolution=resolution, width_px=width,
-                          height_px=height, doors=gaps).with_door_gaps(tol_m=DOOR_ON_WALL_TOL_M)
+                          height_px=height, doors=gaps).with_door_gaps(tol_m=DOOR_ON_WALL_TOL_M, on_covered="remove")
     fp = dataclasses.replace(
         cut,
         doors=doors,

@@ -1,4 +1,9 @@
-"""CLI: ``python -m cf2loc_jax.synthetic --out DIR --scenes N --views-per-scene M ...``."""
+"""CLI: ``python -m cf2loc_jax.synthetic --out DIR --scenes N --views-per-scene M ...``.
+
+``--floorplan PLAN.json [PLAN2.json ... | DIR]`` renders your own plans instead of random houses:
+one scene per plan (``--scenes`` may be left out), split by plan (``--val-fraction 0
+--test-fraction 1`` makes a test set of them all).
+"""
 
 from __future__ import annotations
 
@@ -8,14 +13,14 @@ import sys
 from cf2loc_jax import errors
 from cf2loc_jax.synthetic.houses import PRESETS
 from cf2loc_jax.synthetic.render import Camera
-from cf2loc_jax.synthetic.writer import S3D_TEST_FRACTION, S3D_VAL_FRACTION, DatasetSpec, write_dataset
+from cf2loc_jax.synthetic.writer import S3D_TEST_FRACTION, S3D_VAL_FRACTION, DatasetSpec, plan_paths, write_dataset
 
 
 def build_parser() -> errors.ArgumentParser:
     p = errors.ArgumentParser(prog="python -m cf2loc_jax.synthetic",
                               description="Write a synthetic dataset in the Structured3D F3Loc layout.")
     p.add_argument("--out", required=True, help="output folder (must be empty or absent unless --overwrite)")
-    p.add_argument("--scenes", type=int, required=True, help="number of houses")
+    p.add_argument("--scenes", type=int, help="number of houses (with --floorplan: the number of plans, may be left out)")
     p.add_argument("--views-per-scene", type=int, required=True, help="photos per house")
     p.add_argument("--image-size", type=int, nargs=2, default=(360, 640), metavar=("H", "W"))
     p.add_argument("--seed", type=int, default=0)
@@ -27,8 +32,9 @@ def build_parser() -> errors.ArgumentParser:
     p.add_argument("--max-rooms", type=int, help="override the preset's maximum number of rooms")
     p.add_argument("--symmetric-share", type=float, help="share of houses made of two symmetric copies")
     p.add_argument("--max-furniture", type=int, help="at most this many furniture boxes per room (0 = none)")
-    p.add_argument("--floorplan", metavar="JSON",
-                   help="render every scene in this floorplan (docs/floorplan_schema.md) instead of random houses")
+    p.add_argument("--floorplan", metavar="JSON|DIR", nargs="+",
+                   help="render these floorplans (docs/floorplan_schema.md; a folder: its *.json) instead of "
+                        "random houses, one scene per plan")
     p.add_argument("--fov", type=float, default=80.0, help="horizontal field of view in degrees")
     p.add_argument("--val-fraction", type=float, default=S3D_VAL_FRACTION)
     p.add_argument("--test-fraction", type=float, default=S3D_TEST_FRACTION)
@@ -52,9 +58,12 @@ def spec_from_args(a) -> DatasetSpec:
         over["furniture_per_room"] = (lo, a.max_furniture)
     house = dataclasses.replace(house, **over)
     camera = Camera(height_px=a.image_size[0], width_px=a.image_size[1], fov_deg=a.fov)
-    return DatasetSpec(scenes=a.scenes, views_per_scene=a.views_per_scene, seed=a.seed, camera=camera,
-                       house=house, val_fraction=a.val_fraction, test_fraction=a.test_fraction,
-                       floorplan_json=a.floorplan).check()
+    plans = plan_paths(a.floorplan) if a.floorplan else ()
+    if a.scenes is None and not plans:
+        raise errors.InputError("--scenes is required (unless --floorplan gives the plans)")
+    return DatasetSpec(scenes=len(plans) if a.scenes is None else a.scenes, views_per_scene=a.views_per_scene,
+                       seed=a.seed, camera=camera, house=house, val_fraction=a.val_fraction,
+                       test_fraction=a.test_fraction, floorplans=plans).check()
 
 
 @errors.cli

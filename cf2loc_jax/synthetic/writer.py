@@ -2,7 +2,8 @@
 
 ::
 
-    OUT/split.yaml                  train / val / test lists of scene_XXXXX (contiguous, like S3D)
+    OUT/split.yaml                  train / val / test lists of scene_XXXXX (contiguous, like S3D;
+                                    with user floorplans scene i is plan i, split by plan)
     OUT/generator.json              the command's settings (seed, sizes, configs)
     OUT/scene_XXXXX/imgs/NNN.png    RGB photos
     OUT/scene_XXXXX/map.png         walls 0 on 255, 1-px lines, 0.02 m/px
@@ -34,7 +35,7 @@ import numpy as np
 from tqdm import tqdm
 
 from cf2loc_jax import rays
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.errors import InputError, InputErrors
 from cf2loc_jax.floorplan import Floorplan, render_gray, render_semantic
 from cf2loc_jax.synthetic.houses import House, HouseConfig, generate_house, house_from_floorplan
 from cf2loc_jax.synthetic.poses import PoseConfig, sample_poses
@@ -44,6 +45,7 @@ SCENE_FORMAT = "cf2loc-synthetic-scene"
 # Structured3D's split: scenes 0-2999 train, 3000-3249 val, 3250-3499 test.
 S3D_VAL_FRACTION = 250 / 3500
 S3D_TEST_FRACTION = 250 / 3500
+SHARE_EPS = 1e-9  # split shares below this count as zero (float sums of fractions)
 # Fastest lossless setting measured on noisy renders (about 10 ms for 640x360, ~300 KB).
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
               cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
@@ -62,11 +64,14 @@ class DatasetSpec:
     poses: PoseConfig = PoseConfig()
     val_fraction: float = S3D_VAL_FRACTION
     test_fraction: float = S3D_TEST_FRACTION
-    floorplan_json: str | None = None  # render every scene in this user floorplan instead
+    floorplans: tuple[str, ...] = ()  # user floorplan JSONs: scene i is floorplans[i]
 
     def check(self) -> "DatasetSpec":
         if self.scenes < 1:
             raise InputError(f"--scenes must be >= 1, got {self.scenes}")
+        if self.floorplans and self.scenes != len(self.floorplans):
+            raise InputError(f"--scenes {self.scenes} does not match the {len(self.floorplans)} floorplans "
+                             "(one scene per plan: leave --scenes out)")
         if self.views_per_scene < 1:
             raise InputError(f"--views-per-scene must be >= 1, got {self.views_per_scene}")
         if self.camera.height_px < 8 or self.camera.width_px < 8:
@@ -76,13 +81,23 @@ class DatasetSpec:
         if self.seed < 0:
             raise InputError(f"--seed must be >= 0, got {self.seed}")
         for name, v in (("val", self.val_fraction), ("test", self.test_fraction)):
-            if not 0.0 <= v < 1.0:
-                raise InputError(f"--{name}-fraction must lie in [0, 1), got {v}")
-        if self.val_fraction + self.test_fraction >= 1.0:
-            raise InputError("--val-fraction + --test-fraction must be below 1")
+            if not 0.0 <= v <= 1.0:
+                raise InputError(f"--{name}-fraction must lie in [0, 1], got {v}")
+        if self.val_fraction + self.test_fraction > 1.0 + SHARE_EPS:
+            raise InputError(f"--val-fraction + --test-fraction must be at most 1, got "
+                             f"{self.val_fraction} + {self.test_fraction}")
+        splits = split_scenes(self.scenes, self.val_fraction, self.test_fraction)
+        shares = {"train": 1.0 - self.val_fraction - self.test_fraction, "val": self.val_fraction,
+                  "test": self.test_fraction}
+        empty = [k for k in ("train", "val", "test") if shares[k] > SHARE_EPS and not splits[k]]
+        if empty:
+            what = " and ".join(f"{k} ({shares[k]:.3g})" for k in empty)
+            raise InputError(f"{self.scenes} scene{'s' * (self.scenes != 1)} leave{'s' * (self.scenes == 1)} "
+                             f"the {what} split{'s' * (len(empty) > 1)} without a scene: give more scenes "
+                             "(plans) or set those fractions to 0 (e.g. --val-fraction 0 --test-fraction 1 "
+                             "for a test set)")
         self.house.check()
-        if self.floorplan_json is not None:
-            user_floorplan(self.floorplan_json)
+        load_floorplans(self.floorplans)
         return self
 
     def to_dict(self) -> dict:
@@ -90,11 +105,12 @@ class DatasetSpec:
 
 
 def split_scenes(n: int, val_fraction: float, test_fraction: float) -> dict[str, list[str]]:
-    """Contiguous train / val / test ranges (Structured3D style); val and test get at least
-    one scene each when there are three or more, and test gets one when there are two."""
-    n_test = max(1 if n >= 2 and test_fraction > 0 else 0, int(round(n * test_fraction)))
-    n_val = max(1 if n >= 3 and val_fraction > 0 else 0, int(round(n * val_fraction)))
-    n_train = max(0, n - n_val - n_test)
+    """Contiguous train / val / test ranges (Structured3D style, test last): a split with a
+    positive fraction gets at least one scene while there are scenes left (test first, then
+    val); :meth:`DatasetSpec.check` refuses fractions that leave a split empty."""
+    n_test = min(n, max(1 if test_fraction > 0 else 0, int(round(n * test_fraction))))
+    n_val = min(n - n_test, max(1 if val_fraction > 0 else 0, int(round(n * val_fraction))))
+    n_train = n - n_val - n_test
     names = [scene_name(i) for i in range(n)]
     return {"train": names[:n_train], "val": names[n_train:n_train + n_val], "test": names[n_train + n_val:]}
 
@@ -108,21 +124,55 @@ def scene_rng(seed: int, index: int) -> np.random.Generator:
 
 
 @functools.lru_cache(maxsize=4)
-def user_floorplan(path: str) -> Floorplan:
-    """A validated user floorplan (``InputError`` naming the file otherwise); cached per process."""
-    return Floorplan.from_json(path)
+def user_floorplan(path: str, warn: bool = False) -> Floorplan:
+    """A validated user floorplan (``InputError`` naming the file otherwise); cached per process.
+    Its warnings are logged by :func:`load_floorplans`, once per dataset."""
+    fp = Floorplan.from_json(path, validate=False)
+    return fp.validate(path, warn=warn)
+
+
+def load_floorplans(paths: tuple[str, ...]) -> None:
+    """Validate every plan, logging their warnings; :class:`InputErrors` lists every problem of
+    every plan (one line each)."""
+    bad: list[InputError] = []
+    for path in paths:
+        try:
+            user_floorplan(path, warn=True)
+        except InputError as e:
+            bad += [InputError(line) for line in e.lines()]
+    if len(bad) == 1:
+        raise bad[0]
+    if bad:
+        raise InputErrors(bad)
+
+
+def plan_paths(args: list[str]) -> tuple[str, ...]:
+    """Floorplan JSON files from ``args``: files as given, folders as their ``*.json`` (sorted)."""
+    out: list[str] = []
+    for a in args:
+        if os.path.isdir(a):
+            found = sorted(os.path.join(a, f) for f in os.listdir(a)
+                           if f.lower().endswith(".json") and os.path.isfile(os.path.join(a, f)))
+            if not found:
+                raise InputError("folder holds no floorplan *.json", a)
+            out += found
+        elif os.path.isfile(a):
+            out.append(a)
+        else:
+            raise InputError("no such floorplan file or folder", a)
+    return tuple(out)
 
 
 def make_scene(spec: DatasetSpec, index: int):
     """(house, poses [V, 5] (x_px, y_px, theta, roll, pitch), views, conditions) of scene ``index``.
 
-    With ``spec.floorplan_json`` every scene is that floorplan with its own materials,
-    furniture and views."""
+    With ``spec.floorplans`` scene ``index`` is the plan ``spec.floorplans[index]`` with random
+    materials, furniture and views."""
     rng = scene_rng(spec.seed, index)
-    if spec.floorplan_json is None:
+    if not spec.floorplans:
         house = generate_house(rng, spec.house)
     else:
-        fp = user_floorplan(spec.floorplan_json).with_resolution(spec.house.resolution)  # map.png's m/px
+        fp = user_floorplan(spec.floorplans[index]).with_resolution(spec.house.resolution)  # map.png's m/px
         house = house_from_floorplan(fp, int(rng.integers(2**31)), spec.house)
     geo = SceneGeometry(house)
     poses = sample_poses(geo, spec.views_per_scene, rng, spec.poses, spec.camera.fov_deg)
@@ -161,6 +211,8 @@ def write_scene(folder: str, house: House, poses: np.ndarray, views, conds, spec
     scene["camera"] = dataclasses.asdict(spec.camera)
     scene["views"] = [dataclasses.asdict(c) for c in conds]
     scene["generator"] = {"seed": spec.seed, "scene_index": index}
+    if spec.floorplans:
+        scene["generator"]["floorplan"] = spec.floorplans[index]
     with open(os.path.join(folder, "scene.json"), "w") as f:
         json.dump(scene, f, indent=1)
         f.write("\n")
