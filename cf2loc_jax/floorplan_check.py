@@ -330,12 +330,12 @@ def _opening_problems(fp: F.Floorplan, cfg: CheckConfig, usable: dict[str, np.nd
                 if sup.covered.any():
                     continue  # reported with the covered wall
             if bad:
-                out.append(_not_on_wall(kind, name, s, sup, bad, wi, tol, along, cfg))
+                out.append(_not_on_wall(kind, name, s, sup, bad, wi, tol, cfg))
     return out
 
 
 def _not_on_wall(kind: str, name: str, s: np.ndarray, sup: _Support, bad: list[int], wi: np.ndarray, tol: float,
-                 along: float, cfg: CheckConfig) -> Finding:
+                 cfg: CheckConfig) -> Finding:
     """Why a door/window whose ends ``bad`` touch no wall is not on one."""
     rel = sup.rel
     mid = tuple(0.5 * (s[0] + s[1]))
@@ -353,15 +353,15 @@ def _not_on_wall(kind: str, name: str, s: np.ndarray, sup: _Support, bad: list[i
                        f"(tolerance {tol:.3f} m)", mid, max(d))
     k = max(bad, key=lambda e: sup.end_d[e])
     d, j, end = sup.end_d[k], int(wi[sup.end_wall[k]]), s[k]
-    # Overhang: the door runs along a wall (overlapping it) and this end goes past its end.
-    t_end = 0.0 if k == 0 else rel.length
-    along_walls = sup.on_line & (rel.hi > along) & (rel.lo < rel.length - along)
-    past = along_walls & ((rel.lo > t_end) if k == 0 else (rel.hi < t_end))
+    # Overhang: the nearest wall point lies back inside the door (it is too long at this end);
+    # short: it lies beyond the end (the door stops before it reaches its wall).
+    t = float((sup.end_point[k] - s[0]) @ rel.u)
+    overhang = t < rel.length if k == 1 else t > 0
     fix = f"snaps it onto wall {j}" if kind == "door" and _within(d, cfg.snap_m) else None
     more = f" (and end {_fmt(s[1 - k])} {sup.end_d[1 - k]:.3f} m)" if len(bad) == 2 else ""
-    if past.any():
-        return Finding("end-overhang", name, head + f"its end {_fmt(end)} overhangs the end of the wall it runs "
-                       f"along by {d:.3f} m (nearest wall {j}; tolerance {tol:.3f} m){more}", tuple(end), d, fix=fix)
+    if overhang:
+        return Finding("end-overhang", name, head + f"its end {_fmt(end)} overhangs the end of wall {j} by "
+                       f"{d:.3f} m (tolerance {tol:.3f} m){more}", tuple(end), d, fix=fix)
     return Finding("end-short", name, head + f"its end {_fmt(end)} stops {d:.3f} m short of wall {j} "
                    f"(tolerance {tol:.3f} m){more}", tuple(end), d, fix=fix)
 
@@ -372,16 +372,16 @@ def _crossings(fp: F.Floorplan, i: int, s: np.ndarray, sup: _Support, walls: np.
     out = []
     rel = sup.rel
     name = f"door {i} {_fmt(s[0])}-{_fmt(s[1])}"
+    k = max(bad, key=lambda e: sup.end_d[e]) if bad else -1
     for j in np.nonzero(sup.covered)[0]:
         w = walls[j]
         length = float(np.hypot(*(w[1] - w[0])))
         alone = ""
         if bad:
-            k = max(bad, key=lambda e: sup.end_d[e])
             alone = (f"; once the gap is cut nothing holds the door: its end {_fmt(s[k])} is "
                      f"{sup.end_d[k]:.3f} m from any other wall (tolerance {tol:.3f} m)")
         out.append(Finding("covers-wall", f"wall {wi[j]}", f"lies entirely under {name} ({length:.3f} m; doors "
-                           f"must be gaps){alone}", tuple(0.5 * (w[0] + w[1])), sup.end_d[bad[0]] if bad else None,
+                           f"must be gaps){alone}", tuple(0.5 * (w[0] + w[1])), sup.end_d[k] if bad else None,
                            fix=None if bad else "removes it"))
     overlap = np.minimum(rel.hi, rel.length) - np.maximum(rel.lo, 0.0)
     for j in np.nonzero(sup.on_line & ~sup.covered & (overlap > along + F.ROUNDING_SLACK_M))[0]:
@@ -389,9 +389,11 @@ def _crossings(fp: F.Floorplan, i: int, s: np.ndarray, sup: _Support, walls: np.
         at = s[0] + rel.u * (t0 + overlap[j] / 2)
         out.append(Finding("wall-crosses-door", f"wall {wi[j]}", f"runs {overlap[j]:.3f} m through {name} "
                            "(doors must be gaps in the walls)", tuple(at), float(overlap[j]), fix="cuts the gap"))
+    # An end reported as overhanging this wall is not reported again as crossing it.
+    past = {sup.end_wall[k] for k in bad}
     for j in np.nonzero(~rel.parallel)[0]:
         w = walls[j]
-        if not F.segments_intersect(s, w):
+        if j in past or not F.segments_intersect(s, w):
             continue
         e = w[1] - w[0]
         den = F._cross(rel.u, e)

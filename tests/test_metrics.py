@@ -1,6 +1,7 @@
 """Recall conventions and errors."""
 
 import math
+import os
 
 import numpy as np
 
@@ -45,3 +46,56 @@ def test_random_pose_chance_level():
     hit, hit30 = metrics.random_pose_hits(free, true, 0.02, samples=20000)
     assert abs(hit[0] - math.pi / 100.0) < 0.01  # area of the 1 m disc over 100 m^2
     assert abs(hit30[0] - hit[0] / 6.0) < 0.006
+
+
+def leaky_plan():
+    """Two rooms either side of a 0.12 m wall whose body is open at both ends (as room outlines
+    leave it): the door's gap is cut in both faces but nothing closes the body at its jambs, so
+    the doorway reaches into the wall body and through it to the outside."""
+    from cf2loc_jax import floorplan as F
+
+    a = [[0.51, 0.51], [4.51, 0.51], [4.51, 3.51], [0.51, 3.51]]
+    b = [[4.63, 0.51], [7.51, 0.51], [7.51, 3.51], [4.63, 3.51]]
+    walls = [[a[0], a[1]], [a[2], a[3]], [a[3], a[0]], [b[0], b[1]], [b[1], b[2]], [b[2], b[3]]]
+    for x in (4.51, 4.63):
+        walls += [[[x, 0.51], [x, 1.51]], [[x, 2.41], [x, 3.51]]]
+    return F.Floorplan.fit(walls, [np.array(a), np.array(b)], 0.02, wall_thickness=0.12,
+                           doors=[[[4.57, 1.51], [4.57, 2.41]]])
+
+
+def test_chance_level_counts_the_rooms_not_a_leaking_flood_fill(tmp_path):
+    from cf2loc_jax import floorplan as F
+    from cf2loc_jax import floorplan_check
+    from cf2loc_jax.data import layouts as L
+    from cf2loc_jax.synthetic.houses import PRESETS
+    from cf2loc_jax.synthetic.render import Camera
+    from cf2loc_jax.synthetic.writer import DatasetSpec, write_dataset
+
+    fp = leaky_plan()
+    found = floorplan_check.find_problems(fp)
+    # Valid, with a warning about exactly this leak: each room opens into the wall body.
+    assert [(f.kind, f.subject) for f in found] == [("open-to-outside", "room 0"), ("open-to-outside", "room 1")]
+    gray = F.render_gray(fp)
+    true = np.array([[2.0 / 0.02, 2.0 / 0.02, 0.0]])
+    flood = F.flood_free_space(gray, true)
+    rooms, source = F.camera_free_space(gray, 0.02, true, None)
+    assert source == F.FREE_SPACE_FLOOD and np.array_equal(rooms, flood)
+    path = tmp_path / "leaky.json"
+    fp.to_json(path)
+    rooms, source = F.camera_free_space(gray, 0.02, true, str(path))
+    assert source == F.FREE_SPACE_ROOMS and np.array_equal(rooms, F.free_mask(fp))
+    assert flood[5, 5] and not rooms[5, 5]  # the flood fill reached the outside corner
+    assert flood.sum() > 1.5 * rooms.sum()
+    # Through a dataset rendered from the plan: the rooms give the higher, honest chance level.
+    root = tmp_path / "ds"
+    spec = DatasetSpec(scenes=1, views_per_scene=3, seed=0, camera=Camera(24, 40), house=PRESETS["small"],
+                       val_fraction=0.0, test_fraction=1.0, floorplans=(str(path),))
+    write_dataset(root, spec, progress=False)
+    ds = L.open_dataset(root, "s3d", "test")
+    by_rooms = metrics.chance_level(ds, np.arange(len(ds)))
+    assert by_rooms["free_space"] == f"{F.FREE_SPACE_ROOMS} (1 scene)"
+    os.remove(root / "scene_00000" / "scene.json")  # a raster-only dataset: the labelled fallback
+    ds = L.open_dataset(root, "s3d", "test")
+    by_flood = metrics.chance_level(ds, np.arange(len(ds)))
+    assert by_flood["free_space"] == f"{F.FREE_SPACE_FLOOD} (1 scene)"
+    assert by_rooms["recall_le_1m"] > by_flood["recall_le_1m"] + 1.0  # percentage points (512 samples a query)
