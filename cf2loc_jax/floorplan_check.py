@@ -389,19 +389,19 @@ def _crossings(fp: F.Floorplan, i: int, s: np.ndarray, sup: _Support, walls: np.
         at = s[0] + rel.u * (t0 + overlap[j] / 2)
         out.append(Finding("wall-crosses-door", f"wall {wi[j]}", f"runs {overlap[j]:.3f} m through {name} "
                            "(doors must be gaps in the walls)", tuple(at), float(overlap[j]), fix="cuts the gap"))
-    # An end reported as overhanging this wall is not reported again as crossing it.
-    past = {sup.end_wall[k] for k in bad}
     for j in np.nonzero(~rel.parallel)[0]:
         w = walls[j]
-        if j in past or not F.segments_intersect(s, w):
+        if not F.segments_intersect(s, w):
             continue
         e = w[1] - w[0]
         den = F._cross(rel.u, e)
         if abs(den) < 1e-12:
             continue
         t = float(F._cross(w[0] - s[0], e) / den)
-        if along < t < rel.length - along:
-            at = s[0] + t * rel.u
+        at = s[0] + t * rel.u
+        # An end that overhangs past this wall is reported as the overhang, not again as a crossing.
+        past = any(np.hypot(*(at - s[e])) <= sup.end_d[e] + tol for e in bad)
+        if along < t < rel.length - along and not past:
             out.append(Finding("wall-crosses-door", f"wall {wi[j]}", f"crosses {name} {t:.3f} m from its end "
                                "(doors must be gaps in the walls)", tuple(at), min(t, rel.length - t)))
     return out
@@ -576,6 +576,11 @@ def check_file(path: str, fix: bool = False, out: str | None = None, cfg: CheckC
               + ("; nothing written" if fix else ""))
         return errors.EXIT_BAD_INPUT
     if fix:
+        folder = os.path.dirname(os.path.abspath(out))
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as e:
+            raise errors.InputError(f"cannot create the folder ({e.strerror})", folder) from None
         fp.to_json(out)
         print(f"{path}: valid{warn}; wrote {out} ({len(changes)} change{'s' * (len(changes) != 1)})")
     else:

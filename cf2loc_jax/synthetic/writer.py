@@ -45,6 +45,7 @@ SCENE_FORMAT = "cf2loc-synthetic-scene"
 # Structured3D's split: scenes 0-2999 train, 3000-3249 val, 3250-3499 test.
 S3D_VAL_FRACTION = 250 / 3500
 S3D_TEST_FRACTION = 250 / 3500
+PLAN_CACHE_SIZE = 4096  # validated user plans kept per process (each plan's warnings are logged once)
 SHARE_EPS = 1e-9  # split shares below this count as zero (float sums of fractions)
 # Fastest lossless setting measured on noisy renders (about 10 ms for 640x360, ~300 KB).
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
@@ -123,7 +124,7 @@ def scene_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,)))
 
 
-@functools.lru_cache(maxsize=4)
+@functools.lru_cache(maxsize=PLAN_CACHE_SIZE)
 def user_floorplan(path: str, warn: bool = False) -> Floorplan:
     """A validated user floorplan (``InputError`` naming the file otherwise); cached per process.
     Its warnings are logged by :func:`load_floorplans`, once per dataset."""
