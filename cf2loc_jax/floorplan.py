@@ -66,12 +66,15 @@ import math
 import os
 import logging
 import tempfile
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import cv2
 import numpy as np
 
 from cf2loc_jax.errors import InputError, InputErrors
+
+if TYPE_CHECKING:
+    from cf2loc_jax.floorplan_check import CheckConfig
 
 log = logging.getLogger(__name__)
 
@@ -308,7 +311,8 @@ class Floorplan:
 
     # ---------------------------------------------------------------- checks
 
-    def validate(self, path: str | os.PathLike | None = None, config: Any = None, warn: bool = True) -> "Floorplan":
+    def validate(self, path: str | os.PathLike | None = None, config: "CheckConfig | None" = None,
+                 warn: bool = True) -> "Floorplan":
         """Raise :class:`InputError` (:class:`InputErrors` when there are several) naming every
         problem that :func:`cf2loc_jax.floorplan_check.find_problems` finds; log its warnings
         (rooms open to the outside) unless ``warn`` is false. Returns ``self`` when valid.

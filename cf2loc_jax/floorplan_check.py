@@ -326,7 +326,7 @@ def _opening_problems(fp: F.Floorplan, cfg: CheckConfig, usable: dict[str, np.nd
             sup = _support(s, walls, tol, cfg, kind == "door")
             bad = [k for k in (0, 1) if not _within(sup.end_d[k], tol) and (i, k) not in inner]
             if kind == "door":
-                out += _crossings(fp, i, s, sup, walls, wi, along, bad, tol)
+                out += _crossings(i, s, sup, walls, wi, along, bad, tol)
                 if sup.covered.any():
                     continue  # reported with the covered wall
             if bad:
@@ -366,7 +366,7 @@ def _not_on_wall(kind: str, name: str, s: np.ndarray, sup: _Support, bad: list[i
                    f"(tolerance {tol:.3f} m){more}", tuple(end), d, fix=fix)
 
 
-def _crossings(fp: F.Floorplan, i: int, s: np.ndarray, sup: _Support, walls: np.ndarray, wi: np.ndarray,
+def _crossings(i: int, s: np.ndarray, sup: _Support, walls: np.ndarray, wi: np.ndarray,
                along: float, bad: list[int], tol: float) -> list[Finding]:
     """Walls that run through door ``i``'s opening (doors must be gaps)."""
     out = []

@@ -91,6 +91,7 @@ def test_walls_through_doors_are_rejected_and_fix_cuts_the_gaps(tmp_path):
         F.Floorplan.from_json(path)
     fixed, changes = C.repair(fp)
     assert errors_of(fixed) == [] and any("cut door 0's gap (0.900 m) out of wall 4" in c for c in changes)
+    assert fp.with_door_gaps().validate()  # with_door_gaps' output validates
     gray = F.render_gray(fixed)
     row, col = int(1.96 / RES), int(4.51 / RES)
     assert gray[row, col] == 255 and F.render_gray(fp)[row, col] == 0  # the doorway is open now
