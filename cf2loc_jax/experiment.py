@@ -96,6 +96,8 @@ def stage1_base() -> ml_collections.ConfigDict:
     c.train.val_max_queries = 0  # 0 = the whole validation split
     c.train.depth_loss_weight = 1.0  # auxiliary depth40 L1, only with model.depth_head (ours)
     c.train.best_metric = "recall_le_1m"  # official model selection: val 1 m recall (<=)
+    c.train.nonfinite = "stop"  # a step with a non-finite loss/gradient is dropped; "stop" ends the run, "skip" goes on
+    c.train.log_frame_ids = False  # train records carry their batch's frame ids (crash tests compare them)
 
     c.eval = ml_collections.ConfigDict()
     c.eval.batch_size = 4

@@ -3,6 +3,9 @@
 One data axis over all devices (one device is the trivial mesh): batches are split along
 their leading axis, parameters and optimizer state are replicated. Functions are jitted with
 these as explicit ``in_shardings``/``out_shardings``, so the same code runs on 1 or N devices.
+In a multi-process run (:mod:`cf2loc_jax.distributed`) the mesh spans every process's devices;
+a process holds the rows :func:`process_rows` of each global batch and feeds only those
+(:func:`put_local_batch`).
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ def make_mesh(num_devices: int | None = None) -> Mesh:
     n = len(devices) if num_devices is None else int(num_devices)
     if not 1 <= n <= len(devices):
         raise ValueError(f"asked for {n} devices, {len(devices)} available")
+    if n != len(devices) and jax.process_count() > 1:
+        raise ValueError(f"a multi-process run uses all {len(devices)} devices, not {n}")
     # Auto axes: the compiler propagates shardings from in_/out_shardings (recent JAX makes
     # ``make_mesh`` axes Explicit by default, which would put shardings into every type).
     auto = (jax.sharding.AxisType.Auto,)
@@ -49,6 +54,27 @@ def put_batch(batch: Any, mesh: Mesh) -> Any:
     """Host batch (numpy pytree, global batch on the leading axis) onto the mesh, split by rows."""
     sharding = batch_sharded(mesh)
     return jax.tree.map(lambda x: jax.device_put(np.asarray(x), sharding), batch)
+
+
+def process_rows(mesh: Mesh, batch_size: int) -> tuple[int, int]:
+    """``(shard, num_shards)``: this process holds rows ``[shard * b, (shard + 1) * b)`` of every
+    global batch of ``batch_size`` rows, ``b = batch_size // num_shards`` (``(0, 1)`` in a
+    single-process run)."""
+    check_batch_size(batch_size, mesh)
+    index = batch_sharded(mesh).addressable_devices_indices_map((batch_size,))
+    rows = sorted({r for (sl,) in index.values() for r in range(*sl.indices(batch_size))})
+    start, size = rows[0], len(rows)
+    if rows != list(range(start, start + size)) or start % size or batch_size % size:
+        raise ValueError(f"this process's devices hold rows {rows[:4]}... of {batch_size}, not one equal block")
+    return start // size, batch_size // size
+
+
+def put_local_batch(batch: Any, mesh: Mesh, batch_size: int) -> Any:
+    """This process's rows (:func:`process_rows`) of a global batch of ``batch_size`` rows onto
+    the mesh, as global arrays split by rows (``jax.make_array_from_process_local_data``)."""
+    sharding = batch_sharded(mesh)
+    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(
+        sharding, np.asarray(x), (batch_size, *np.shape(x)[1:])), batch)
 
 
 def put_replicated(tree: Any, mesh: Mesh) -> Any:

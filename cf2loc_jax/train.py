@@ -12,6 +12,17 @@ are replicated (one device is the trivial mesh). AdamW, cosine LR from ``optim.l
 clipping; the frozen image backbone gets no updates. Orbax keeps the latest checkpoints (with
 the input iterator's state, so a resumed run sees exactly the batches it would have seen) and
 the best one by validation recall; metrics go to ``DIR/metrics.jsonl``.
+
+Crashes: a run killed at any moment resumes with the same command and ends bitwise where an
+uninterrupted run ends (on CPU; ``tests/test_crash.py``, ``bin/kill_campaign``): orbax commits a
+checkpoint by renaming it when complete, ``config.json`` is replaced atomically, and on resume
+``metrics.jsonl`` is cut back to the restored step (records after it are recomputed).
+Non-finite values: a step whose loss or gradient is not finite is dropped inside the jitted
+update (parameters, optimizer and batch statistics keep their values), so no checkpoint ever
+holds one; ``train.nonfinite = "skip"`` counts it and goes on, ``"stop"`` ends the run with one
+line (exit 2); either way ``metrics.jsonl`` gets a ``"split": "nonfinite"`` record.
+Multi-host (``--multihost``, :mod:`cf2loc_jax.distributed`): the mesh spans all processes, each
+reads its rows of every global batch, only process 0 writes config and metrics.
 """
 
 from __future__ import annotations
@@ -35,7 +46,8 @@ import optax
 from tqdm import tqdm
 
 from cf2loc_jax import (
-    checkpoints, configlib, diffusion, evaluate, experiment, geometry, inference, metrics, refiner, runtime, sharding,
+    checkpoints, configlib, diffusion, distributed, evaluate, experiment, faults, geometry, inference, metrics, refiner,
+    runtime, sharding,
 )
 from cf2loc_jax.data.pipeline import stage1_loader, stage2_loader
 from cf2loc_jax.errors import ArgumentParser, InputError, cli
@@ -44,6 +56,8 @@ from cf2loc_jax.stage1 import Stage1Model
 
 
 INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+NONFINITE_ACTIONS = ("skip", "stop")
+NONFINITE_KEYS = ("nonfinite_loss", "nonfinite_grads")  # 1.0 where the step's loss / a gradient was not finite
 
 
 @flax.struct.dataclass
@@ -206,28 +220,45 @@ def stage2_loss(model: DenseRefiner, stage1: Stage1Model, params, batch_stats, b
 LossFn = Callable[[Any, Any, dict, jax.Array, Any], tuple[jax.Array, tuple[dict, Any]]]
 
 
+def _all_finite(tree: Any) -> jax.Array:
+    leaves = jax.tree.leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.bool_(True)
+
+
 def train_step(state: TrainState, batch: dict, frozen: Any, *, loss_fn: LossFn, tx: optax.GradientTransformation,
                lr_fn: Callable) -> tuple[TrainState, dict]:
     """One optimizer step (pure): returns the new state and scalar metrics. ``loss_fn(params,
     batch_stats, batch, key, frozen)``; ``frozen`` holds inputs that are not trained (stage 2:
-    the stage-1 variables)."""
+    the stage-1 variables). A step with a non-finite loss or gradient changes nothing but the
+    step counter (the batch is consumed) and says so in ``logs[NONFINITE_KEYS]``."""
     key = jax.random.fold_in(state.key, state.step)
     grad_fn = jax.value_and_grad(loss_fn, argnums=0, has_aux=True)
-    (_, (logs, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key, frozen)
+    (loss, (logs, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key, frozen)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    logs = dict(logs, grad_norm=optax.tree.norm(grads), lr=lr_fn(state.step))
-    return state.replace(step=state.step + 1, params=params, batch_stats=new_stats, opt_state=opt_state), logs
+    loss_ok, grads_ok = jnp.isfinite(loss), _all_finite(grads)
+    ok = loss_ok & grads_ok
+    new = jax.tree.map(lambda n, o: jnp.where(ok, n, o), (params, new_stats, opt_state),
+                       (state.params, state.batch_stats, state.opt_state))
+    logs = dict(logs, grad_norm=optax.tree.norm(grads), lr=lr_fn(state.step),
+                **dict(zip(NONFINITE_KEYS, (1.0 - loss_ok.astype(jnp.float32), 1.0 - grads_ok.astype(jnp.float32)))))
+    return state.replace(step=state.step + 1, params=new[0], batch_stats=new[1], opt_state=new[2]), logs
 
 
-def jit_update(loss_fn: LossFn, tx, lr_fn, mesh, state: TrainState, frozen: Any = None):
+def jit_update(loss_fn: LossFn, tx, lr_fn, mesh, state: TrainState, frozen: Any = None, frame_ids: bool = False):
     """``step(state, batch) -> (state, logs)``: :func:`train_step` jitted once, the state donated,
-    the batch split over the mesh's data axis, state and ``frozen`` replicated."""
+    the batch split over the mesh's data axis, state and ``frozen`` replicated; with
+    ``frame_ids`` the logs also carry the (global) batch's ``frame_ids``."""
     repl, rows = sharding.replicated(mesh), sharding.batch_sharded(mesh)
     state_sh = jax.tree.map(lambda _: repl, state)
     frozen = sharding.put_replicated({} if frozen is None else frozen, mesh)
+
+    def update(state, batch, frozen):
+        new, logs = train_step(state, batch, frozen, loss_fn=loss_fn, tx=tx, lr_fn=lr_fn)
+        return new, (dict(logs, frame_ids=batch["frame_id"]) if frame_ids else logs)
+
     step = jax.jit(
-        functools.partial(train_step, loss_fn=loss_fn, tx=tx, lr_fn=lr_fn),
+        update,
         in_shardings=(state_sh, rows, jax.tree.map(lambda _: repl, frozen)),
         out_shardings=(state_sh, repl),
         donate_argnums=0,
@@ -357,45 +388,109 @@ def make_task(config: ml_collections.ConfigDict, stage1: tuple | None = None) ->
 
 
 class MetricsWriter:
-    """Appends one JSON object per line to ``DIR/metrics.jsonl``."""
+    """Appends one JSON object per line to ``DIR/metrics.jsonl`` (only where ``enabled``: the
+    primary process of a multi-process run)."""
 
-    def __init__(self, run_dir: str):
+    def __init__(self, run_dir: str, enabled: bool = True):
         self.path = os.path.join(run_dir, "metrics.jsonl")
+        self.enabled = enabled
 
     def write(self, record: dict) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record, sort_keys=True) + "\n")
+        """Append ``record``; a non-finite number is written as ``null`` (strict JSON)."""
+        if self.enabled:
+            record = {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in record.items()}
+            with open(self.path, "a") as f:
+                f.write(json.dumps(record, sort_keys=True) + "\n")
+
+    def rewind(self, step: int) -> int:
+        """Keep the records of steps up to ``step`` (a resumed run recomputes the later ones) and
+        drop a line cut short by a crash; atomic. Returns how many records were dropped."""
+        if not self.enabled or not os.path.exists(self.path):
+            return 0
+        with open(self.path) as f:
+            lines = f.read().splitlines()
+        kept = []
+        for line in lines:
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(record, dict) and record.get("step", 0) <= step:
+                kept.append(line)
+        if len(kept) < len(lines):
+            tmp = self.path + ".tmp"
+            with open(tmp, "w") as f:
+                f.write("".join(line + "\n" for line in kept))
+            os.replace(tmp, self.path)
+        return len(lines) - len(kept)
 
 
 def _scalars(tree: dict) -> dict:
     return {k: float(v) for k, v in jax.device_get(tree).items()}
 
 
+class NonFiniteMonitor:
+    """Reads each step's non-finite flags one step late (the host does not wait for the step it
+    has just dispatched), records a non-finite step and stops the run when ``action == "stop"``."""
+
+    def __init__(self, action: str, writer: MetricsWriter, skipped: int = 0):
+        if action not in NONFINITE_ACTIONS:
+            raise InputError(f"config.train.nonfinite must be one of {', '.join(NONFINITE_ACTIONS)}, got {action!r}")
+        self.action, self.writer, self.skipped = action, writer, skipped
+        self.pending: tuple[int, dict] | None = None
+        self.last_saved = 0
+
+    def push(self, step: int, logs: dict) -> None:
+        """Check the previous step, remember this one."""
+        self.flush()
+        self.pending = (step, logs)
+
+    def flush(self) -> None:
+        """Check the remembered step now (before anything is logged or saved)."""
+        if self.pending is None:
+            return
+        step, logs = self.pending
+        self.pending = None
+        flags = jax.device_get({k: logs[k] for k in (*NONFINITE_KEYS, "loss")})
+        what = [k.removeprefix("nonfinite_") for k in NONFINITE_KEYS if flags[k] > 0]
+        if not what:
+            return
+        self.skipped += 1
+        self.writer.write({"step": step, "split": "nonfinite", "nonfinite": what, "loss": float(flags["loss"]),
+                           "action": self.action, "skipped_total": self.skipped})
+        if self.action == "stop":
+            raise InputError(f"non-finite {' and '.join(what)} at step {step}: training stopped "
+                             f"(train.nonfinite=stop); the checkpoints are those of step {self.last_saved} or earlier")
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress: bool = True) -> dict:
     """Train ``config.stage`` in ``workdir`` (resuming from its latest checkpoint); returns the
-    last validation metrics (and ``best``)."""
+    last validation metrics (and ``best``, ``step``, ``nonfinite_skipped``)."""
     stage1 = None
     if config.get("stage") == 2:
         config, stage1 = with_stage1(config, workdir)
     elif config.get("stage") != 1:
         raise InputError(f"config.stage must be 1 or 2, got {config.get('stage')}")
+    primary = distributed.is_primary()
     os.makedirs(workdir, exist_ok=True)
     saved = os.path.join(workdir, checkpoints.CONFIG_FILE)
     if os.path.exists(saved):
         old = checkpoints.read_config(workdir)
         if configlib.plain(old.model) != configlib.plain(config.model):
             raise InputError("workdir holds a run with a different model config; use a new --workdir", workdir)
-    checkpoints.write_config(workdir, config)
+    if primary:
+        checkpoints.write_config(workdir, config)
 
     mesh = sharding.make_mesh(config.train.num_devices or None)
     data_cfg = experiment.data_config(config)
-    sharding.check_batch_size(data_cfg.batch_size, mesh)
+    shard = sharding.process_rows(mesh, data_cfg.batch_size)
+    fault = faults.from_env()
 
     task = make_task(config, stage1)
-    train_ds = experiment.open_split(config, config.dataset.train_split, progress)
-    val_ds = experiment.open_split(config, config.dataset.val_split, progress)
+    train_ds = experiment.open_split(config, config.dataset.train_split, progress and primary)
+    val_ds = experiment.open_split(config, config.dataset.val_split, progress and primary)
     val_frames = experiment.validation_frames(config, val_ds)
-    loader = task.loader(train_ds, data_cfg, training=True)
+    loader = task.loader(train_ds, data_cfg, training=True, shard=shard)
     steps_per_epoch = loader.steps_per_epoch
     if steps_per_epoch == 0:
         raise InputError(f"train split has {len(train_ds)} frames, fewer than one batch of {data_cfg.batch_size}")
@@ -412,61 +507,83 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
                                    {"step": state.step, "opt_state": state.opt_state, "key": state.key})
     best_meta = ckpt.best_meta()
     best = best_meta["value"] if best_meta else -math.inf
+    writer = MetricsWriter(workdir, enabled=primary)
+    monitor = NonFiniteMonitor(config.train.nonfinite, writer)
     if restored is not None:
-        step, model_vars, train_vars, data_state, _ = restored
+        step, model_vars, train_vars, data_state, meta = restored
         state = TrainState(train_vars["step"], model_vars["params"], model_vars["batch_stats"],
                            train_vars["opt_state"], train_vars["key"])
         loader.set_state(data_state)
+        monitor.skipped = int(meta.get("nonfinite_skipped", 0))
+        monitor.last_saved = step
+    writer.rewind(int(state.step))  # a crash after the last checkpoint: its records are recomputed
     state = sharding.put_replicated(state, mesh)
-    step_fn = jit_update(task.loss_fn, tx, lr_fn, mesh, state, task.frozen)
-    writer = MetricsWriter(workdir)
+    step_fn = jit_update(task.loss_fn, tx, lr_fn, mesh, state, task.frozen, frame_ids=config.train.log_frame_ids)
 
     def save_latest():
         ckpt.save_latest(int(state.step), {"params": state.params, "batch_stats": state.batch_stats},
                          {"step": state.step, "opt_state": state.opt_state, "key": state.key},
-                         loader.get_state(), {"epoch": loader.epoch, "step": int(state.step), **task.meta})
+                         loader.get_state(), {"epoch": loader.epoch, "step": int(state.step),
+                                              "nonfinite_skipped": monitor.skipped, **task.meta})
+        monitor.last_saved = int(state.step)
+
+    def put(batch):
+        if shard[1] == 1:
+            return sharding.put_batch(batch, mesh)
+        return sharding.put_local_batch(batch, mesh, data_cfg.batch_size)
 
     step = int(state.step)
     last_val: dict = {}
-    bar = tqdm(total=total_steps, initial=step, desc="train", unit="step", dynamic_ncols=True, disable=not progress)
+    bar = tqdm(total=total_steps, initial=step, desc="train", unit="step", dynamic_ncols=True,
+               disable=not (progress and primary))
     t0, t_steps = time.perf_counter(), 0
     try:
         while step < total_steps:
-            batch = next(loader)
-            state, logs = step_fn(state, sharding.put_batch(batch, mesh))
+            batch = fault.poison(next(loader), step + 1)
+            with fault.phase("step", step + 1):
+                state, logs = step_fn(state, put(batch))
             step += 1
             t_steps += 1
             bar.update(1)
-            if step % config.train.log_every_steps == 0 or step == total_steps:
+            monitor.push(step, logs)
+            do_log = step % config.train.log_every_steps == 0 or step == total_steps
+            do_eval = step % eval_every == 0 or step == total_steps
+            if do_log or do_eval or step % config.train.checkpoint_every_steps == 0:
+                monitor.flush()
+            if do_log:
+                frame_ids = logs.pop("frame_ids", None)
                 rec = _scalars(logs)
                 rec.update(step=step, epoch=step / steps_per_epoch, split="train",
                            steps_per_sec=t_steps / (time.perf_counter() - t0))
+                if frame_ids is not None:
+                    rec["frame_ids"] = np.asarray(jax.device_get(frame_ids)).tolist()
                 t0, t_steps = time.perf_counter(), 0
-                if not np.isfinite(rec["loss"]):
-                    raise FloatingPointError(f"non-finite training loss at step {step}: {rec['loss']}")
                 writer.write(rec)
                 bar.set_postfix(loss=f"{rec['loss']:.4f}", lr=f"{rec['lr']:.2e}")
-            if step % eval_every == 0 or step == total_steps:
-                last_val = task.validate(state.variables(), val_ds, mesh, val_frames)
+            if do_eval:
+                with fault.phase("val", step):
+                    last_val = task.validate(state.variables(), val_ds, mesh, val_frames)
                 writer.write({"step": step, "epoch": step / steps_per_epoch, "split": "val", **last_val})
                 value = last_val.get(config.train.best_metric, -math.inf)
-                bar.write(f"[val] step {step}: " + ", ".join(
-                    f"{k}={last_val[k]:.3g}" for k in ("recall_le_1m", "recall_le_0.5m", "recall_le_0.1m", "median_xy_m")
-                    if k in last_val))
+                if primary:
+                    bar.write(f"[val] step {step}: " + ", ".join(
+                        f"{k}={last_val[k]:.3g}" for k in ("recall_le_1m", "recall_le_0.5m", "recall_le_0.1m",
+                                                           "median_xy_m") if k in last_val))
                 if value > best:
                     best = value
                     ckpt.save_best(step, {"params": state.params, "batch_stats": state.batch_stats},
                                    {"metric": config.train.best_metric, "value": value, "step": step, "val": last_val,
                                     **task.meta})
-                save_latest()
-            elif step % config.train.checkpoint_every_steps == 0:
-                save_latest()
+            if do_eval or step % config.train.checkpoint_every_steps == 0:
+                with fault.phase("save", step):
+                    save_latest()
+        monitor.flush()
     finally:
         bar.close()
         loader.close()
         ckpt.wait()
         ckpt.close()
-    return {**last_val, "best": best, "step": step}
+    return {**last_val, "best": best, "step": step, "nonfinite_skipped": monitor.skipped}
 
 
 @cli
@@ -476,14 +593,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--config", required=True, help="experiment file, e.g. configs/synthetic.py")
     p.add_argument("--workdir", required=True, help="run directory (resumes if it holds a checkpoint)")
     p.add_argument("--no-progress", action="store_true")
+    distributed.add_arguments(p)
     args, rest = p.parse_known_args(argv)
     bad = [a for a in rest if not a.startswith("--config.")]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)}")
-    config = configlib.load(args.config, rest)
     runtime.configure_cli()
+    distributed.initialize(args)  # before the config file runs any JAX code
+    config = configlib.load(args.config, rest)
     result = train_and_evaluate(config, args.workdir, progress=not args.no_progress)
-    print(json.dumps(result, indent=2, sort_keys=True))
+    if distributed.is_primary():
+        print(json.dumps(result, indent=2, sort_keys=True))
 
 
 if __name__ == "__main__":

@@ -11,7 +11,11 @@ and ``b``:
 * evaluation: ``range(N)`` in order, one pass, no augmentation; stage-2 candidates are drawn
   with ``refiner_eval_seed`` so every evaluation sees the same ones.
 
-The iterator's state is the number of batches it has handed out (plus what identifies the
+In a multi-process run each process reads only its rows of every global batch
+(``shard=(i, n)``: rows ``[i * B/n, (i + 1) * B/n)`` of batch ``b``, the same stream positions
+an unsharded loader puts there), so the global batches are those of one process, whatever ``n``.
+
+The iterator's state is the number of (global) batches it has handed out (plus what identifies the
 stream); a loader built with that state slices the stream there and yields exactly the batches
 the first one would have yielded next, whatever the number of workers. Worker processes (grain
 ``mp_prefetch``) run the NumPy/PIL/OpenCV transforms of :mod:`cf2loc_jax.data.transforms`;
@@ -67,13 +71,19 @@ class BatchLoader:
     """
 
     def __init__(self, dataset: FrameDataset, config: DataConfig, stage: int, training: bool | None = None,
-                 state: dict | None = None, frames: np.ndarray | None = None):
+                 state: dict | None = None, frames: np.ndarray | None = None, shard: tuple[int, int] = (0, 1)):
         if stage not in (1, 2):
             raise ValueError(f"stage must be 1 or 2, got {stage}")
+        index, count = shard
+        if not 0 <= index < count or config.batch_size % count:
+            raise ValueError(f"shard {index} of {count} does not split batches of {config.batch_size}")
         self.dataset = dataset
         self.config = config
         self.stage = stage
         self.training = dataset.split == "train" if training is None else bool(training)
+        if count > 1 and not (self.training or config.drop_remainder_eval):
+            raise ValueError("a sharded loader needs full batches (training or data.drop_remainder_eval)")
+        self.shard = (int(index), int(count))
         # The frame ids the stream draws from (all, or a subset such as a validation subset).
         self.frames = np.arange(len(dataset)) if frames is None else np.asarray(frames, np.int64)
         self.num_frames = len(self.frames)
@@ -100,7 +110,11 @@ class BatchLoader:
         else:
             seed = cfg.refiner_eval_seed if self.stage == 2 else cfg.seed
         ds = ds.random_map(transform, seed=seed)
-        return ds.batch(cfg.batch_size, drop_remainder=self.training or cfg.drop_remainder_eval)
+        index, count = self.shard
+        if count == 1:
+            return ds.batch(cfg.batch_size, drop_remainder=self.training or cfg.drop_remainder_eval)
+        # Global batch b = local batches b * count .. b * count + count - 1; this shard takes one.
+        return ds.batch(cfg.batch_size // count, drop_remainder=True)[index::count]
 
     def _start(self) -> Iterator:
         cfg = self.config
@@ -186,14 +200,18 @@ class BatchLoader:
 
 
 def stage1_loader(dataset: FrameDataset, config: DataConfig, training: bool | None = None,
-                  state: dict | None = None, frames: np.ndarray | None = None) -> BatchLoader:
+                  state: dict | None = None, frames: np.ndarray | None = None,
+                  shard: tuple[int, int] = (0, 1)) -> BatchLoader:
     """Stage-1 batches: ``image``, ``floorplan``, ``pose``, ``wh``, ``depth``, ``resolution``,
-    ``rot_k``, ``frame_id`` (see :func:`batch_spec`); ``frames`` restricts the stream to those ids."""
-    return BatchLoader(dataset, config, 1, training, state, frames)
+    ``rot_k``, ``frame_id`` (see :func:`batch_spec`); ``frames`` restricts the stream to those ids;
+    ``shard=(i, n)`` yields only this process's rows of each batch."""
+    return BatchLoader(dataset, config, 1, training, state, frames, shard)
 
 
 def stage2_loader(dataset: FrameDataset, config: DataConfig, training: bool | None = None,
-                  state: dict | None = None, frames: np.ndarray | None = None) -> BatchLoader:
+                  state: dict | None = None, frames: np.ndarray | None = None,
+                  shard: tuple[int, int] = (0, 1)) -> BatchLoader:
     """Stage-2 batches: ``image``, ``local_map``, ``pose``, ``candidate``, ``wh``,
-    ``target_dxy_m``, ``target_dtheta``, ``score_target``, ``resolution``, ``rot_k``, ``frame_id``."""
-    return BatchLoader(dataset, config, 2, training, state, frames)
+    ``target_dxy_m``, ``target_dtheta``, ``score_target``, ``resolution``, ``rot_k``, ``frame_id``
+    (``shard`` as :func:`stage1_loader`)."""
+    return BatchLoader(dataset, config, 2, training, state, frames, shard)

@@ -1,0 +1,129 @@
+"""Multi-host training on JAX's runtime: two CPU processes (gloo collectives) on localhost train
+as one process with the same global batch does, resume after one of them is killed, and each
+process reads only its rows of every batch."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cf2loc_jax import experiment
+from cf2loc_jax.bench.kill_campaign import compare_runs, read_metrics, train_command
+from cf2loc_jax.data.pipeline import stage1_loader
+from cf2loc_jax.distributed import check_arguments
+from cf2loc_jax.errors import InputError
+from conftest import tiny_config
+from test_crash import write_config
+
+ROOT = Path(__file__).resolve().parents[1]
+PROCESSES = 2
+TIMEOUT_S = 600
+OVERRIDES = {"train.max_steps": 4, "train.eval_every_steps": 2, "train.checkpoint_every_steps": 2,
+             "train.log_frame_ids": True, "model.dropout": 0.1, "train.val_max_queries": 4}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _env(devices: int, fault: str = "") -> dict:
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    env.pop("CF2LOC_FAULT", None)
+    if fault:
+        env["CF2LOC_FAULT"] = fault
+    return env
+
+
+def _start_processes(cmd: list[str], faults: dict[int, str] | None = None) -> list[subprocess.Popen]:
+    port = _free_port()
+    return [subprocess.Popen(cmd + ["--coordinator", f"localhost:{port}", "--num-processes", str(PROCESSES),
+                                    "--process-id", str(i)], env=_env(1, (faults or {}).get(i, "")), cwd=ROOT,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for i in range(PROCESSES)]
+
+
+def _finish(procs: list[subprocess.Popen]) -> list[tuple[int, str]]:
+    return [(p.wait(TIMEOUT_S), p.communicate()[1][-3000:]) for p in procs]
+
+
+def test_two_processes_train_like_one_and_resume_after_one_is_killed(tiny_dataset, tmp_path):
+    config = write_config(tmp_path / "tiny.py", tiny_dataset, **OVERRIDES)
+    reference, multi, crashed = (str(tmp_path / n) for n in ("one_process", "two_processes", "crashed"))
+    # The reference: one process with two devices, the same mesh shape and global batch.
+    one = subprocess.run(train_command(config, reference), env=_env(PROCESSES), cwd=ROOT, capture_output=True,
+                         text=True, timeout=TIMEOUT_S)
+    assert one.returncode == 0, one.stderr[-3000:]
+    results = _finish(_start_processes(train_command(config, multi)))
+    assert all(rc == 0 for rc, _ in results), results
+    same = compare_runs(reference, multi)
+    assert same["equal"], same["mismatches"]
+    assert same["steps_compared"] == 4 and any(r["split"] == "val" for r in read_metrics(multi))
+
+    # Process 1 dies inside step 3 (latest = 2); process 0 then waits in a collective until the
+    # launcher (as SLURM would) takes it down. The same command resumes both.
+    procs = _start_processes(train_command(config, crashed), faults={1: "step@3"})
+    assert procs[1].wait(TIMEOUT_S) == -signal.SIGKILL, procs[1].communicate()[1][-3000:]
+    time.sleep(0.5)
+    if procs[0].poll() is None:
+        procs[0].send_signal(signal.SIGKILL)
+    procs[0].wait(TIMEOUT_S)
+    results = _finish(_start_processes(train_command(config, crashed)))
+    assert all(rc == 0 for rc, _ in results), results
+    resumed = compare_runs(reference, crashed)
+    assert resumed["equal"], resumed["mismatches"]
+
+
+def test_each_process_reads_its_rows_of_the_same_global_batches(tiny_dataset):
+    c = tiny_config(tiny_dataset)
+    ds = experiment.open_split(c, "train", progress=False)
+    cfg = experiment.data_config(c)
+    with stage1_loader(ds, cfg, training=True) as full:
+        whole = [next(full) for _ in range(5)]
+        state = full.get_state()
+    for count in (2, 4):
+        parts = []
+        for index in range(count):
+            with stage1_loader(ds, cfg, training=True, shard=(index, count)) as loader:
+                parts.append([next(loader) for _ in range(5)])
+                assert loader.get_state() == state  # the state counts global batches: resumable anywhere
+        for b in range(5):
+            for key in whole[b]:
+                np.testing.assert_array_equal(np.concatenate([p[b][key] for p in parts]), whole[b][key])
+    with stage1_loader(ds, cfg, training=True, shard=(1, 2), state={**state, "next_batch": 3}) as loader:
+        np.testing.assert_array_equal(next(loader)["frame_id"], whole[3]["frame_id"][2:])
+    with pytest.raises(ValueError, match="does not split"):
+        stage1_loader(ds, cfg, training=True, shard=(0, 3))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--coordinator", "localhost:1234"], "go together"),
+    (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "HOST:PORT"),
+    (["--coordinator", "h:1", "--num-processes", "0", "--process-id", "0"], "at least 1"),
+    (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"], r"\[0, 2\)"),
+])
+def test_bad_multihost_flags_are_one_line(argv, message):
+    from cf2loc_jax import distributed
+    from cf2loc_jax.errors import ArgumentParser
+
+    p = ArgumentParser()
+    distributed.add_arguments(p)
+    with pytest.raises(InputError, match=message):
+        check_arguments(p.parse_args(argv))
+
+
+def test_multihost_without_a_cluster_is_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "cf2loc_jax.train", "--config", "configs/synthetic.py",
+                           "--workdir", str(tmp_path / "w"), "--multihost"], env=_env(1), cwd=ROOT,
+                          capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert proc.stderr.strip().splitlines()[-1].startswith("error: cannot start the multi-host runtime"), proc.stderr
