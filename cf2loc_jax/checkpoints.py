@@ -19,6 +19,7 @@ import json
 import os
 from typing import Any
 
+import jax
 import ml_collections
 import orbax.checkpoint as ocp
 
@@ -53,6 +54,15 @@ def read_config(run_dir: str) -> ml_collections.ConfigDict:
             return configlib.from_json(f.read())
     except (json.JSONDecodeError, ValueError) as e:
         raise InputError(f"unreadable config: {e}", path)
+
+
+def local_target(item_dir: str | os.PathLike) -> Any:
+    """A restore target for the arrays saved in ``item_dir`` (``.../<step>/model``): each array
+    whole on this process's first device, whatever mesh saved it (a run trained on several
+    devices or processes, read by one process)."""
+    here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    tree = ocp.StandardCheckpointer().metadata(os.path.abspath(os.fspath(item_dir))).item_metadata
+    return jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=here), tree)
 
 
 class RunCheckpoints:
@@ -111,7 +121,9 @@ class RunCheckpoints:
         for manager in order:
             step = manager.latest_step()
             if step is not None:
-                restore = ocp.args.StandardRestore(model_like) if model_like is not None else ocp.args.StandardRestore()
+                if model_like is None:
+                    model_like = local_target(os.path.join(os.fspath(manager.directory), str(step), "model"))
+                restore = ocp.args.StandardRestore(model_like)
                 out = manager.restore(step, args=ocp.args.Composite(model=restore, meta=ocp.args.JsonRestore()))
                 return step, out["model"], out["meta"]
         raise InputError("run directory has no checkpoint yet", self.run_dir)

@@ -30,6 +30,9 @@ def get_config():
     return tiny_config({root!r}, **{overrides!r})
 '''
 # 8 steps: checkpoints at 2, 4 (and 3, 6, 8 with validation), dropout on so the RNG matters.
+# Subprocess runs compile without XLA's optimisation passes (twice as fast to start cold on CPU;
+# the runs compared all use the same flags, so bitwise equality still means the same program).
+FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0"
 CRASH_OVERRIDES = {"train.max_steps": 8, "train.eval_every_steps": 3, "train.checkpoint_every_steps": 2,
                    "train.log_frame_ids": True, "model.dropout": 0.1}
 
@@ -40,7 +43,12 @@ def write_config(path: Path, root, **overrides) -> str:
     return str(path)
 
 
-def test_killed_three_times_ends_bitwise_like_an_uninterrupted_run(tiny_dataset, tmp_path):
+@pytest.fixture
+def fast_compile(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", FAST_COMPILE_FLAGS)
+
+
+def test_killed_three_times_ends_bitwise_like_an_uninterrupted_run(tiny_dataset, tmp_path, fast_compile):
     config = write_config(tmp_path / "tiny.py", tiny_dataset, **CRASH_OVERRIDES)
     reference, run = str(tmp_path / "reference"), str(tmp_path / "crashed")
     proc = run_start(train_command(config, reference), cwd=str(ROOT))

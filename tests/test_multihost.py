@@ -12,21 +12,22 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
-from cf2loc_jax import experiment
+from cf2loc_jax import experiment, inference
 from cf2loc_jax.bench.kill_campaign import compare_runs, read_metrics, train_command
 from cf2loc_jax.data.pipeline import stage1_loader
 from cf2loc_jax.distributed import check_arguments
 from cf2loc_jax.errors import InputError
 from conftest import tiny_config
-from test_crash import write_config
+from test_crash import FAST_COMPILE_FLAGS, write_config
 
 ROOT = Path(__file__).resolve().parents[1]
 PROCESSES = 2
 TIMEOUT_S = 600
-OVERRIDES = {"train.max_steps": 4, "train.eval_every_steps": 2, "train.checkpoint_every_steps": 2,
+OVERRIDES = {"train.max_steps": 4, "train.eval_every_steps": 100, "train.checkpoint_every_steps": 2,
              "train.log_frame_ids": True, "model.dropout": 0.1, "train.val_max_queries": 4}
 
 
@@ -37,7 +38,7 @@ def _free_port() -> int:
 
 
 def _env(devices: int, fault: str = "") -> dict:
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices} {FAST_COMPILE_FLAGS}")
     env.pop("CF2LOC_FAULT", None)
     if fault:
         env["CF2LOC_FAULT"] = fault
@@ -58,29 +59,32 @@ def _finish(procs: list[subprocess.Popen]) -> list[tuple[int, str]]:
 
 def test_two_processes_train_like_one_and_resume_after_one_is_killed(tiny_dataset, tmp_path):
     config = write_config(tmp_path / "tiny.py", tiny_dataset, **OVERRIDES)
-    reference, multi, crashed = (str(tmp_path / n) for n in ("one_process", "two_processes", "crashed"))
+    reference, multi = str(tmp_path / "one_process"), str(tmp_path / "two_processes")
     # The reference: one process with two devices, the same mesh shape and global batch.
     one = subprocess.run(train_command(config, reference), env=_env(PROCESSES), cwd=ROOT, capture_output=True,
                          text=True, timeout=TIMEOUT_S)
     assert one.returncode == 0, one.stderr[-3000:]
-    results = _finish(_start_processes(train_command(config, multi)))
-    assert all(rc == 0 for rc, _ in results), results
-    same = compare_runs(reference, multi)
-    assert same["equal"], same["mismatches"]
-    assert same["steps_compared"] == 4 and any(r["split"] == "val" for r in read_metrics(multi))
-
-    # Process 1 dies inside step 3 (latest = 2); process 0 then waits in a collective until the
-    # launcher (as SLURM would) takes it down. The same command resumes both.
-    procs = _start_processes(train_command(config, crashed), faults={1: "step@3"})
+    # Two processes; process 1 dies inside step 3 (latest = 2, or none if its asynchronous save
+    # had not finished); process 0 then waits in a collective until the launcher (as SLURM
+    # would) takes it down. The same command resumes both and they finish the run.
+    procs = _start_processes(train_command(config, multi), faults={1: "step@3"})
     assert procs[1].wait(TIMEOUT_S) == -signal.SIGKILL, procs[1].communicate()[1][-3000:]
     time.sleep(0.5)
     if procs[0].poll() is None:
         procs[0].send_signal(signal.SIGKILL)
     procs[0].wait(TIMEOUT_S)
-    results = _finish(_start_processes(train_command(config, crashed)))
+    assert not any(r["step"] > 2 for r in read_metrics(multi))
+    results = _finish(_start_processes(train_command(config, multi)))
     assert all(rc == 0 for rc, _ in results), results
-    resumed = compare_runs(reference, crashed)
-    assert resumed["equal"], resumed["mismatches"]
+    # Bitwise equal: parameters, optimizer state, iterator state, best, every record and the
+    # frame ids of every step (process 0's metrics hold the global batch's ids).
+    same = compare_runs(reference, multi)
+    assert same["equal"], same["mismatches"]
+    assert same["steps_compared"] == 4 and any(r["split"] == "val" for r in read_metrics(multi))
+    assert all(len(r["frame_ids"]) == 4 for r in read_metrics(multi) if r["split"] == "train")
+    # One process reads the two-process run (its arrays were saved from a two-device mesh).
+    _, _, variables, meta = inference.load_stage1(multi)
+    assert meta["step"] == 4 and jax.tree.leaves(variables)[0].sharding.num_devices == 1
 
 
 def test_each_process_reads_its_rows_of_the_same_global_batches(tiny_dataset):

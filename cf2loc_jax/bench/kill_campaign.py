@@ -94,14 +94,18 @@ def partial_checkpoints(run: str) -> list[str]:
 
 
 def _restore(run: str, which: str, items: tuple[str, ...]) -> tuple[int, dict]:
+    """The newest checkpoint's ``items`` on this process's first device, whatever devices and
+    processes saved it (a two-process run compared with a one-process one)."""
     import orbax.checkpoint as ocp
+
+    from cf2loc_jax.checkpoints import local_target
 
     path = os.path.abspath(os.path.join(run, "checkpoints", which))
     manager = ocp.CheckpointManager(path, options=ocp.CheckpointManagerOptions(create=False), item_names=items)
     try:
         step = manager.latest_step()
-        json_items = {"data", "meta"}
-        args = {k: ocp.args.JsonRestore() if k in json_items else ocp.args.StandardRestore() for k in items}
+        args = {k: ocp.args.JsonRestore() if k in ("data", "meta") else
+                ocp.args.StandardRestore(local_target(os.path.join(path, str(step), k))) for k in items}
         return step, dict(manager.restore(step, args=ocp.args.Composite(**args)))
     finally:
         manager.close()
