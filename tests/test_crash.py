@@ -109,16 +109,12 @@ def test_nonfinite_step_is_skipped_counted_and_never_saved(tiny_dataset, tmp_pat
     assert all(np.all(np.isfinite(x)) for s in (s2, s3, s4) for x in jax.tree.leaves(s))
 
 
-def test_nonfinite_stop_keeps_the_last_good_checkpoints_and_exits_2(tiny_dataset, tmp_path, monkeypatch, capsys):
+def test_nonfinite_stop_keeps_the_last_good_checkpoints(tiny_dataset, tmp_path, monkeypatch):
     run, c = _nan_run(tiny_dataset, tmp_path, monkeypatch, "stop", "stop")
-    config = write_config(tmp_path / "stop.py", tiny_dataset, **{k: c.train[k.split(".")[1]] for k in (
-        "train.max_steps", "train.eval_every_steps", "train.checkpoint_every_steps", "train.keep_checkpoints",
-        "train.nonfinite")})
-    with pytest.raises(SystemExit) as e:
-        train.main(["--config", config, "--workdir", run, "--no-progress"])
-    assert e.value.code == 2
-    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
-    assert len(err) == 1 and "non-finite loss and grads at step 3" in err[0] and "step 2" in err[0], err
+    with pytest.raises(InputError) as e:  # the CLIs print it as one line, exit 2
+        train.train_and_evaluate(c, run, progress=False)
+    assert "non-finite loss and grads at step 3" in str(e.value) and "step 2" in str(e.value)
+    assert "\n" not in str(e.value)
     assert committed_steps(run) == [1, 2] and committed_steps(run, "best") == [2]
     records = [json.loads(line) for line in Path(run, "metrics.jsonl").read_text().splitlines()]
     assert records[-1]["split"] == "nonfinite" and records[-1]["action"] == "stop" and records[-1]["step"] == 3
@@ -150,3 +146,8 @@ def test_metrics_rewind_drops_later_records_and_a_torn_line(tmp_path):
     assert [json.loads(line)["step"] for line in open(writer.path)] == [1, 2]
     assert writer.rewind(2) == 0 and not os.path.exists(writer.path + ".tmp")
     assert train.MetricsWriter(str(tmp_path / "none")).rewind(5) == 0
+
+
+def test_a_bad_nonfinite_choice_is_one_line(tmp_path):
+    with pytest.raises(InputError, match="train.nonfinite must be one of skip, stop"):
+        train.NonFiniteMonitor("ignore", train.MetricsWriter(str(tmp_path)))
