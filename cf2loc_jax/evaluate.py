@@ -178,7 +178,11 @@ def main(argv: list[str] | None = None) -> None:
 
     argv = sys.argv[1:] if argv is None else argv
     p = ArgumentParser(prog="cf2loc_jax.evaluate", description=__doc__.split("\n")[0])
-    p.add_argument("--checkpoint", required=True, help="run directory (from train or convert)")
+    from cf2loc_jax import raymatch
+
+    p.add_argument("--checkpoint", help="run directory (from train or convert); raymatch_oracle needs only the data")
+    p.add_argument("--method", default="cf2loc", choices=("cf2loc", *raymatch.METHODS),
+                   help="cf2loc, or F3Loc-style ray matching on predicted (raymatch) or true depth40 (raymatch_oracle)")
     p.add_argument("--split", default="test")
     p.add_argument("--root", help="dataset root (default: the one the run was trained on)")
     p.add_argument("--layout", help="dataset layout: s3d, zind, semrayloc, gibson")
@@ -189,6 +193,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--particles", type=int, help="particles per query (default 64)")
     p.add_argument("--modes", choices=("top_k", "mean_shift"), help="mode selection")
     p.add_argument("--no-progress", action="store_true")
+    raymatch.add_arguments(p)
     args, rest = p.parse_known_args(argv)
     runtime.configure_cli()
     bad = [a for a in rest if not a.startswith("--config.")]
@@ -199,6 +204,11 @@ def main(argv: list[str] | None = None) -> None:
     extra += [f"--config.diffusion.sample_steps={args.steps}"] if args.steps else []
     extra += [f"--config.diffusion.sample_particles={args.particles}"] if args.particles else []
     extra += [f"--config.modes.method={args.modes}"] if args.modes else []
+    if args.method != "cf2loc":
+        print(raymatch.evaluate_cli(args, tuple(extra + rest), p.error)[1])
+        return
+    if not args.checkpoint:
+        p.error("--checkpoint is required")
     summary = evaluate(args.checkpoint, args.split, args.out, tuple(extra + rest), args.batch_size,
                        args.max_queries, not args.no_progress)
     print(results_markdown(summary, f"{args.split} split"))
