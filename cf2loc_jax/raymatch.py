@@ -361,20 +361,26 @@ def require_depth_head(model, run_dir: str) -> None:
         raise InputError("this run has no depth head (model.depth_head is off); --method raymatch needs one", run_dir)
 
 
+def _image_depth(module, image: jax.Array) -> jax.Array:
+    tokens, _ = module.image_encoder(image, False)
+    return module.predict_depth(tokens)
+
+
+@functools.lru_cache(maxsize=4)
+def depth_fn(model) -> Callable:
+    """The jitted ``(variables, image [B, H, W, 3]) -> depth40 [B, D]`` of a stage-1 model: only the
+    image branch and the depth head run (the map branch does not feed them)."""
+    return jax.jit(lambda variables, image: model.apply(variables, image, method=_image_depth))
+
+
 def predicted_depth(run_dir: str, config: ml_collections.ConfigDict, model, variables, dataset: FrameDataset,
                     frame_ids: np.ndarray, batch_size: int, progress: bool = True) -> tuple[np.ndarray, float]:
     """The depth head's depth40 ``[N, D]`` for ``frame_ids`` and the seconds it took (jitted, batched)."""
     from cf2loc_jax import experiment
     from cf2loc_jax.data.pipeline import stage1_loader
-    from cf2loc_jax.stage1 import Stage1Model
 
     require_depth_head(model, run_dir)
-
-    def depth_of(module: Stage1Model, image):
-        tokens, _ = module.image_encoder(image, False)
-        return module.predict_depth(tokens)
-
-    fn = jax.jit(lambda v, img: model.apply(v, img, method=depth_of))
+    fn = depth_fn(model)
     data_cfg = dataclasses.replace(experiment.data_config(config), batch_size=batch_size)
     out = np.zeros((len(frame_ids), model.config.depth_columns))
     where = {int(f): i for i, f in enumerate(frame_ids)}

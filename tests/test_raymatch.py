@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import re
@@ -141,15 +142,16 @@ def test_memory_refusal_names_the_size_and_a_step_that_fits():
         raymatch.RayMatchConfig(orientations=40)
 
 
-def _untrained_run(root, path, depth_head: bool):
-    """A stage-1 run directory with freshly initialised weights (no training needed here)."""
+def _untrained_run(root, path):
+    """A stage-1 run directory with a depth head and freshly initialised weights (no training)."""
     from conftest import tiny_config
 
-    c = tiny_config(root, **{"model.depth_head": depth_head})
+    c = tiny_config(root, **{"model.depth_head": True})
     model = experiment.build_model(c)
     b = experiment.example_batch(c, 1)
-    variables = model.init(jax.random.PRNGKey(0), b["image"], b["floorplan"], jnp.zeros((1, 1, 4)),
-                           jnp.zeros((1, 1), jnp.int32), b["wh"], b["resolution"], train=False)
+    init = jax.jit(functools.partial(model.init, train=False))
+    variables = init(jax.random.PRNGKey(0), b["image"], b["floorplan"], jnp.zeros((1, 1, 4)),
+                     jnp.zeros((1, 1), jnp.int32), b["wh"], b["resolution"])
     checkpoints.write_config(str(path), c)
     store = checkpoints.RunCheckpoints(str(path))
     store.save_best(0, {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}, {"stage": 1})
@@ -182,7 +184,7 @@ def test_oracle_cli_writes_predictions_summary_and_timings(tiny_dataset, tmp_pat
 
 
 def test_learned_cli_uses_the_depth_head_and_refuses_runs_without_one(tiny_dataset, tmp_path, capsys):
-    run = _untrained_run(tiny_dataset, tmp_path / "depth_run", depth_head=True)
+    run = _untrained_run(tiny_dataset, tmp_path / "depth_run")
     out = tmp_path / "learned"
     evaluate.main(["--method", "raymatch", "--checkpoint", str(run), "--split", "test", "--out", str(out),
                    "--no-progress"])
@@ -199,9 +201,13 @@ def test_learned_cli_uses_the_depth_head_and_refuses_runs_without_one(tiny_datas
     np.testing.assert_allclose(some, all_rows[[3, 1]], rtol=1e-5)
     assert all_rows.shape == (len(ds), 40) and np.all(all_rows > 0)
 
-    plain = _untrained_run(tiny_dataset, tmp_path / "plain_run", depth_head=False)
-    code, err = _main_exit(["--method", "raymatch", "--checkpoint", str(plain), "--out", str(tmp_path / "x")], capsys)
-    assert code == 2 and len(err) == 1 and "no depth head" in err[0] and str(plain) in err[0]
+    # A run without a depth head (what load_stage1 builds from its config) is refused, naming the run.
+    from conftest import tiny_config
+
+    plain = experiment.build_model(tiny_config(tiny_dataset))
+    with pytest.raises(InputError, match="no depth head") as e:
+        raymatch.require_depth_head(plain, "runs/plain")
+    assert str(e.value).startswith("runs/plain: ")
 
 
 def test_bad_input_is_one_line_and_exit_2(tiny_dataset, tmp_path, capsys):
