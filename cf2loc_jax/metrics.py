@@ -77,15 +77,39 @@ def summary(xy_err: np.ndarray, th_err: np.ndarray) -> dict[str, float]:
     return out
 
 
-def table(rows: Mapping[str, Mapping[str, float]], op: str = "le") -> str:
-    """A Markdown table of recalls, one row per method/stage, for ``op`` in ``lt``/``le``."""
+Z95 = 1.959963984540054  # two-sided 95 % normal quantile
+
+
+def wilson_interval(percent: float, n: int, z: float = Z95) -> tuple[float, float]:
+    """95 % Wilson score interval (percent) of a recall of ``percent`` over ``n`` queries: the
+    spread a recall measured on ``n`` photos has (it stays inside [0, 100] for small ``n``)."""
+    if n <= 0:
+        return (0.0, 100.0)
+    p = percent / 100.0
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return 100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half)
+
+
+def table(rows: Mapping[str, Mapping[str, float]], op: str = "le", intervals: bool = True) -> str:
+    """A Markdown table of recalls, one row per method/stage, for ``op`` in ``lt``/``le``; with
+    ``intervals`` each recall carries its 95 % Wilson interval over the row's ``count`` queries."""
     d, a = JOINT_THRESHOLD
     keys = [f"recall_{op}_{_name(t)}" for t in DISTANCE_THRESHOLDS_M] + [f"recall_{op}_{_name(d)}_{a:g}deg"]
     sym = "<" if op == "lt" else "<="
     head = [f"{sym} {_name(t)}" for t in DISTANCE_THRESHOLDS_M] + [f"{sym} {_name(d)}, {a:g}°"]
     lines = ["| | " + " | ".join(head) + " | n |", "|---|" + "---:|" * (len(head) + 1)]
+
+    def cell(r: Mapping[str, float], k: str) -> str:
+        if k not in r:
+            return "-"
+        if not (intervals and r.get("count")):
+            return f"{r[k]:.1f}"
+        lo, hi = wilson_interval(r[k], int(r["count"]))
+        return f"{r[k]:.1f} ({lo:.1f}-{hi:.1f})"
+
     for name, r in rows.items():
-        vals = " | ".join(f"{r[k]:.1f}" if k in r else "-" for k in keys)
+        vals = " | ".join(cell(r, k) for k in keys)
         lines.append(f"| {name} | {vals} | {r.get('count', '-')} |")
     return "\n".join(lines)
 

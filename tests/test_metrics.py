@@ -24,8 +24,10 @@ def test_errors_and_both_conventions():
     assert r["recall_le_1m_30deg"] == 75.0
     s = metrics.summary(xy, th)
     assert s["count"] == 4 and s["median_xy_m"] == np.median(xy)
-    tab = metrics.table({"stage 1": s}).splitlines()
+    tab = metrics.table({"stage 1": s}, intervals=False).splitlines()
     assert "<= 0.1m" in tab[0] and tab[2].startswith("| stage 1 | 50.0 | 50.0 | 75.0 | 75.0 | 4 |")
+    lo, hi = metrics.wilson_interval(50.0, 4)
+    assert f"| 50.0 ({lo:.1f}-{hi:.1f}) |" in metrics.table({"stage 1": s}).splitlines()[2]
 
 
 def test_oracle_recall_uses_first_n_particles():
@@ -99,3 +101,18 @@ def test_chance_level_counts_the_rooms_not_a_leaking_flood_fill(tmp_path):
     by_flood = metrics.chance_level(ds, np.arange(len(ds)))
     assert by_flood["free_space"] == f"{F.FREE_SPACE_FLOOD} (1 scene)"
     assert by_rooms["recall_le_1m"] > by_flood["recall_le_1m"] + 1.0  # percentage points (512 samples a query)
+
+
+def test_wilson_interval_covers_the_truth_about_95_percent_of_the_time():
+    rng = np.random.default_rng(0)
+    p, n, hits = 0.22, 160, 0
+    for _ in range(2000):
+        k = rng.binomial(n, p)
+        lo, hi = metrics.wilson_interval(100.0 * k / n, n)
+        hits += lo <= 100 * p <= hi
+    assert 0.93 <= hits / 2000 <= 0.97
+    lo, hi = metrics.wilson_interval(0.0, 20)
+    assert lo == 0.0 and 10.0 < hi < 20.0  # stays in range at 0 %
+    # 160 photos: about +-6 points at 22 % (the quickstart's old test split).
+    lo, hi = metrics.wilson_interval(21.9, 160)
+    assert 5.0 < 21.9 - lo < 7.5 and 5.0 < hi - 21.9 < 7.5
