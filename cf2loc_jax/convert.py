@@ -509,14 +509,14 @@ def read_refiner_checkpoint(path: str) -> tuple[dict[str, np.ndarray], dict | No
 REFINER_IMAGE_PREFIXES = tuple(weights.REFINER + k for k in ("image_encoder.", "image_norm.", "image_mixer."))
 
 
-def convert_refiner_checkpoint(path: str, refiner_yaml: str | None, stage1_config: ml_collections.ConfigDict,
+def convert_refiner_checkpoint(path: str, state_dict: Mapping, cfg: Mapping | None, refiner_yaml: str | None,
+                               stage1_config: ml_collections.ConfigDict,
                                stage1_params: Mapping) -> tuple[ml_collections.ConfigDict, dict, dict]:
     """``(config, variables, meta)`` of the refiner run for an official refiner checkpoint
-    trained on the stage 1 of ``stage1_config``."""
+    (``state_dict`` and its config ``cfg``, from ``refiner_yaml`` or the header) trained on the
+    stage 1 of ``stage1_config``."""
     from cf2loc_jax.refiner import RefinerConfig
 
-    state_dict, header = read_refiner_checkpoint(path)
-    cfg = read_official_yaml(refiner_yaml, stage=2) if refiner_yaml else header
     source = refiner_yaml or f"{path} (hyper_parameters)"
     if cfg is None:
         raise InputError("the refiner checkpoint has no hyper_parameters: pass --refiner-config "
@@ -558,6 +558,7 @@ def convert_refiner_checkpoint(path: str, refiner_yaml: str | None, stage1_confi
     for f in dataclasses.fields(rcfg):
         if f.name != "image":
             config.model[f.name] = getattr(rcfg, f.name)
+    config.model.own_image_branch = own
     if own:
         config.model.image = stage1_config.model.copy_and_resolve_references()
         del config.model.image["dav2_checkpoint"]
@@ -597,6 +598,9 @@ def convert_official(stage1: str, official_config: str, out: str, dav2: str | No
     """
     _check_out(os.path.abspath(out), overwrite)
     yaml_cfg = read_official_yaml(official_config)
+    if refiner is not None:  # read (and refuse) the stage-2 inputs before the stage-1 work
+        r_state, r_header = read_refiner_checkpoint(refiner)
+        r_cfg = read_official_yaml(refiner_config, stage=2) if refiner_config else r_header
     ckpt = read_stage1_checkpoint(stage1)
     derived = derive_config(yaml_cfg, ckpt.header, official_config, stage1, prefer_header, vit)
     config = derived.config
@@ -662,7 +666,7 @@ def convert_official(stage1: str, official_config: str, out: str, dav2: str | No
     if refiner is None:
         write_run_dir(out, config, variables, meta, overwrite)
         return meta
-    r_config, r_vars, r_meta = convert_refiner_checkpoint(refiner, refiner_config, config, params)
+    r_config, r_vars, r_meta = convert_refiner_checkpoint(refiner, r_state, r_cfg, refiner_config, config, params)
     r_meta["stage1"] = meta
     write_run_dir(out, r_config, r_vars, r_meta, overwrite, nested={STAGE1_SUBDIR: (config, variables, meta)})
     return r_meta

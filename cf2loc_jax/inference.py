@@ -232,8 +232,10 @@ def _restore_checked(run_dir: str, model, which: str, init_args) -> tuple[dict, 
     got = _shapes({"params": variables.get("params", {}), "batch_stats": variables.get("batch_stats", {})})
     if want != got:
         missing = sorted(set(want) - set(got))[:3]
+        extra = sorted(set(got) - set(want))[:3]
         wrong = sorted(k for k in set(want) & set(got) if want[k] != got[k])[:3]
-        raise InputError(f"checkpoint does not match its model config (missing {missing}, shape mismatch {wrong})", run_dir)
+        raise InputError(f"checkpoint does not match its model config (missing {missing}, unexpected {extra}, "
+                         f"shape mismatch {wrong})", run_dir)
     return variables, dict(meta, step=step)
 
 
