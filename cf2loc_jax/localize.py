@@ -30,6 +30,7 @@ from cf2loc_jax import experiment, floorplan, geometry, runtime, viz
 from cf2loc_jax.data.layouts import gray_of, read_map_file, read_rgb
 from cf2loc_jax.data.transforms import floorplan_input, prepare_image
 from cf2loc_jax.errors import ArgumentParser, InputError, cli
+from cf2loc_jax.refiner import check_crop_fits
 from cf2loc_jax.inference import SamplerConfig, load_run, localize_two_stage, query_keys, stage1_localize
 
 
@@ -105,9 +106,7 @@ def localize(image_path: str, floorplan_path: str, run_dir: str, resolution: flo
         if crop_src is None:
             crop_src = load_floorplan(floorplan_path, resolution, rc.representation)[0]
             crop_src = np.ascontiguousarray(crop_src[::-1]) if flip else crop_src
-        if rc.crop_size_m / res > 4 * max(h, w):
-            raise InputError(f"the refiner's {rc.crop_size_m} m crop is far larger than the map "
-                             f"({w * res:.2f} x {h * res:.2f} m at {res} m/px): wrong --resolution?", floorplan_path)
+        check_crop_fits(rc.crop_size_m, w * res, h * res, floorplan_path)
         fn = jax.jit(functools.partial(localize_two_stage, run.stage1, run.refiner, resolution=float(res), sampler=sampler))
         full = np.asarray(crop_src, np.float32)[None, ..., None]
         both = jax.device_get(fn(run.variables, batch["image"], batch["floorplan"], full, batch["wh"], keys=keys))

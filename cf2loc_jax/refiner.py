@@ -216,6 +216,20 @@ class DenseRefiner(nn.Module):
         return RefinerOutput(dxy, dtheta, score, logits)
 
 
+CROP_MAX_MAP_RATIO = 2.0  # a crop over twice the map's larger side is mostly border: refused
+
+
+def check_crop_fits(crop_size_m: float, width_m: float, height_m: float, where: str | None = None) -> None:
+    """One-line :class:`InputError` when the refiner's crop does not fit the map (wrong
+    resolution, or a crop size meant for another dataset)."""
+    from cf2loc_jax.errors import InputError
+
+    if not crop_size_m <= CROP_MAX_MAP_RATIO * max(width_m, height_m):
+        raise InputError(f"the refiner's {crop_size_m:g} m crop does not fit a {width_m:.2f} x {height_m:.2f} m map "
+                         f"(at most {CROP_MAX_MAP_RATIO:g}x its larger side): wrong resolution, or "
+                         "set model.crop_size_m", where)
+
+
 # --------------------------------------------------------------------------- poses
 
 
@@ -255,16 +269,21 @@ def smooth_l1(x: jax.Array, beta: float = 1.0) -> jax.Array:
 
 def refiner_loss_terms(out: RefinerOutput, batch: Mapping[str, jax.Array], crop_size_m: float,
                        heatmap_sigma_m: float) -> dict[str, jax.Array]:
-    """The official loss terms (means over the batch)."""
+    """The official loss terms (means over the batch). A ``residual_weight`` per sample (hard
+    negatives: 0) restricts the residual terms (xy, theta, heatmap) to the weighted samples;
+    without it (or all ones) they are the official means."""
     n = out.heatmap_logits.shape[-1]
     side = int(round(math.sqrt(n)))
     local = jnp.asarray(token_local_m(side, crop_size_m))
     target = heatmap_target(local, batch["target_dxy_m"], heatmap_sigma_m)
     score_t = batch["score_target"]
+    w = batch.get("residual_weight")
+    w = jnp.ones_like(score_t) if w is None else w
+    mean = lambda x: jnp.sum(w * x) / jnp.maximum(jnp.sum(w), 1.0)  # noqa: E731
     return {
-        "xy_loss": jnp.mean(smooth_l1(out.dxy_m - batch["target_dxy_m"])),
-        "theta_loss": jnp.mean(1.0 - jnp.cos(out.dtheta - batch["target_dtheta"])),
+        "xy_loss": mean(jnp.mean(smooth_l1(out.dxy_m - batch["target_dxy_m"]), axis=-1)),
+        "theta_loss": mean(1.0 - jnp.cos(out.dtheta - batch["target_dtheta"])),
         "score_loss": jnp.mean(optax.sigmoid_binary_cross_entropy(out.score_logit, score_t)),
-        "heatmap_loss": jnp.mean(-jnp.sum(target * jax.nn.log_softmax(out.heatmap_logits, axis=-1), axis=-1)),
+        "heatmap_loss": mean(-jnp.sum(target * jax.nn.log_softmax(out.heatmap_logits, axis=-1), axis=-1)),
     }
 

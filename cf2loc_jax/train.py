@@ -395,6 +395,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
     train_ds = experiment.open_split(config, config.dataset.train_split, progress)
     val_ds = experiment.open_split(config, config.dataset.val_split, progress)
     val_frames = experiment.validation_frames(config, val_ds)
+    if config.stage == 2:
+        for scene in train_ds.scenes + val_ds.scenes:
+            w, h = scene.map_wh
+            refiner.check_crop_fits(config.model.crop_size_m, w * scene.resolution, h * scene.resolution, scene.dir)
     loader = task.loader(train_ds, data_cfg, training=True)
     steps_per_epoch = loader.steps_per_epoch
     if steps_per_epoch == 0:

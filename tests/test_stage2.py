@@ -109,6 +109,9 @@ def test_stage1_of_another_map_mode_is_refused(trained_run, tmp_path):
     c = tiny_refiner_config(trained_run[0], stage1_convention="metric_cell_center_v1", **{"train.max_steps": 1})
     with pytest.raises(InputError, match="coordinate convention"):
         train.train_and_evaluate(c, str(tmp_path / "r2"), progress=False)
+    c = tiny_refiner_config(trained_run[0], **{"model.crop_size_m": 500.0, "train.max_steps": 1})
+    with pytest.raises(InputError, match="does not fit"):
+        train.train_and_evaluate(c, str(tmp_path / "r4"), progress=False)
     c = tiny_refiner_config(tmp_path / "nothing", **{"train.max_steps": 1})
     with pytest.raises(InputError, match="stage-1 run not found"):
         train.train_and_evaluate(c, str(tmp_path / "r3"), progress=False)
@@ -120,3 +123,34 @@ def test_data_crop_fields_follow_the_model(trained_run):
     c = tiny_refiner_config(trained_run[0], **{"data.refiner_crop_size_m": 7.0})
     with pytest.raises(InputError, match="set by config.model"):
         experiment.data_config(c)
+
+
+def test_hard_negatives_only_in_training_and_masked(trained_run):
+    """data.jitter_negative_p (ours): negatives have residual_weight 0 and a low score target;
+    evaluation streams never draw them; masked samples do not move the residual losses."""
+    import jax.numpy as jnp
+
+    from cf2loc_jax import refiner
+
+    c = tiny_refiner_config(trained_run[0], **{"data.jitter_negative_p": 0.5, "data.batch_size": 24})
+    c, _ = train.with_stage1(c, str(trained_run[0]))
+    ds = experiment.open_split(c, "train", progress=False)
+    with stage2_loader(ds, experiment.data_config(c), training=True) as loader:
+        b = next(loader)
+    w = b["residual_weight"]
+    assert 0 < w.sum() < len(w)
+    assert np.median(b["score_target"][w == 0]) < 0.2 < np.median(b["score_target"][w == 1])
+    with stage2_loader(ds, experiment.data_config(c), training=False) as loader:
+        assert np.all(next(loader)["residual_weight"] == 1.0)
+    rng = np.random.default_rng(0)
+    out = refiner.RefinerOutput(jnp.asarray(rng.normal(size=(4, 2))), jnp.asarray(rng.normal(size=4)),
+                                jnp.asarray(rng.normal(size=4)), jnp.asarray(rng.normal(size=(4, 16))))
+    batch = {"target_dxy_m": jnp.asarray(rng.normal(size=(4, 2))), "target_dtheta": jnp.zeros(4),
+             "score_target": jnp.full(4, 0.5), "residual_weight": jnp.array([1.0, 1.0, 0.0, 1.0])}
+    a = refiner.refiner_loss_terms(out, batch, 5.0, 0.2)
+    moved = dict(batch, target_dxy_m=batch["target_dxy_m"].at[2].set(9.0), target_dtheta=batch["target_dtheta"].at[2].set(2.0))
+    b2 = refiner.refiner_loss_terms(out, moved, 5.0, 0.2)
+    for k in ("xy_loss", "theta_loss", "heatmap_loss"):
+        assert float(a[k]) == pytest.approx(float(b2[k]))
+    full = refiner.refiner_loss_terms(out, dict(moved, residual_weight=jnp.ones(4)), 5.0, 0.2)
+    assert float(full["xy_loss"]) > float(a["xy_loss"])

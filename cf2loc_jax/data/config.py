@@ -68,6 +68,12 @@ class DataConfig:
     refiner_representation: str = "gray"
     refiner_oriented_crop: bool = True  # False: the official axis-aligned ablation
     refiner_eval_seed: int = 42  # official refiner_val_seed: fixed candidates for evaluation
+    # Ours, off officially (0): with this probability a training candidate is a hard negative,
+    # the kind of wrong hypothesis stage 1 produces -- half near the truth with the heading off
+    # by negative_min_deg..180 deg, half anywhere in the map -- so that the score learns to rank
+    # K > 1 candidates; its residual losses are masked (only the score is trained on it).
+    jitter_negative_p: float = 0.0
+    negative_min_deg: float = 60.0
 
     def __post_init__(self):
         def bad(field: str, why: str):
@@ -92,6 +98,10 @@ class DataConfig:
             bad("rot90_p", "must lie in [0, 1]")
         if not self.rot90_ks or any(k not in (0, 1, 2, 3) for k in self.rot90_ks):
             bad("rot90_ks", "must be a non-empty list of 0..3")
+        if not 0.0 <= self.jitter_negative_p < 1.0:
+            bad("jitter_negative_p", "must lie in [0, 1)")
+        if not 0.0 < self.negative_min_deg <= 180.0:
+            bad("negative_min_deg", "must lie in (0, 180]")
         for f in ("seed", "refiner_eval_seed"):
             if not 0 <= getattr(self, f) < 2**32:
                 bad(f, "must lie in [0, 2**32)")

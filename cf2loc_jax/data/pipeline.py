@@ -56,7 +56,8 @@ def batch_spec(cfg: DataConfig, stage: int, num_rays: int) -> dict[str, tuple[tu
     c = 1 if cfg.refiner_representation == "gray" else NUM_LABELS
     s = cfg.refiner_crop_out_size
     return {**common, "local_map": ((s, s, c), np.float32), "candidate": ((3,), np.float32),
-            "target_dxy_m": ((2,), np.float32), "target_dtheta": ((), np.float32), "score_target": ((), np.float32)}
+            "target_dxy_m": ((2,), np.float32), "target_dtheta": ((), np.float32), "score_target": ((), np.float32),
+            "residual_weight": ((), np.float32)}
 
 
 class BatchLoader:

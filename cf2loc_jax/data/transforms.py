@@ -97,6 +97,9 @@ def refiner_source(ds: FrameDataset, scene_index: int, representation: str) -> n
     return src if src.ndim == 2 else src[..., 0]
 
 
+NEGATIVE_NEAR_SIGMA_M = 0.5  # position spread of the near hard negatives
+
+
 def sample_rot90(rng: np.random.Generator, cfg: DataConfig) -> int:
     """The augmentation's ``k``: 0 with probability ``1 - p``, else one of ``rot90_ks``."""
     if cfg.rot90_p <= 0.0 or rng.random() >= cfg.rot90_p:
@@ -131,6 +134,24 @@ def sample_candidate(pose: np.ndarray, wh: tuple[int, int], resolution: float, r
     cand[0] = np.clip(cand[0], 0.0, max(wh[0] - 1.0, 0.0))
     cand[1] = np.clip(cand[1], 0.0, max(wh[1] - 1.0, 0.0))
     cand[2] = geometry.wrap_angle(cand[2] + dtheta)
+    return cand
+
+
+def sample_negative(pose: np.ndarray, wh: tuple[int, int], resolution: float, rng: np.random.Generator,
+                    cfg: DataConfig) -> np.ndarray:
+    """A hard negative candidate (``data.jitter_negative_p``, ours): half the time near the truth
+    (N(0, 0.5 m)) with the heading off by ``negative_min_deg``..180 deg either way, else a uniform
+    pose anywhere in the map."""
+    cand = np.asarray(pose, dtype=np.float64).copy()
+    if rng.random() < 0.5:
+        cand[:2] += rng.normal(0.0, NEGATIVE_NEAR_SIGMA_M, size=2) / resolution
+        off = math.radians(rng.uniform(cfg.negative_min_deg, 180.0)) * (1.0 if rng.random() < 0.5 else -1.0)
+        cand[2] = geometry.wrap_angle(cand[2] + off)
+    else:
+        cand[:2] = rng.uniform(0.0, 1.0, size=2) * (np.asarray(wh, np.float64) - 1.0)
+        cand[2] = rng.uniform(0.0, 2.0 * math.pi)
+    cand[0] = np.clip(cand[0], 0.0, max(wh[0] - 1.0, 0.0))
+    cand[1] = np.clip(cand[1], 0.0, max(wh[1] - 1.0, 0.0))
     return cand
 
 
@@ -229,7 +250,10 @@ class Stage2Transform(FrameTransform):
     def fields(self, src, pose, scene, frame, rng) -> dict:
         cfg = self.config
         h, w = src.shape[:2]
-        cand = sample_candidate(pose, (w, h), scene.resolution, rng, cfg)
+        negative = self.training and cfg.jitter_negative_p > 0 and rng.random() < cfg.jitter_negative_p
+        sample = sample_negative if negative else sample_candidate
+        cand = sample(pose, (w, h), scene.resolution, rng, cfg)
         return {"local_map": refiner_crop(src, cand, scene.resolution, cfg),
                 "candidate": cand.astype(np.float32),
+                "residual_weight": np.float32(0.0 if negative else 1.0),
                 **refiner_targets(pose, cand, scene.resolution, cfg)}
