@@ -100,6 +100,23 @@ def _crops(dataset: FrameDataset, frame_ids: np.ndarray, candidates: np.ndarray,
     return np.stack(out)
 
 
+def _query_count(dataset: FrameDataset, frames: np.ndarray | None, max_queries: int) -> int:
+    n = len(dataset) if frames is None else len(frames)
+    return n if not max_queries else min(max_queries, n)
+
+
+def _padded_batches(loader, batch_size: int, total: int) -> Iterator[tuple[dict, dict, int]]:
+    """``(batch, batch padded to batch_size, rows to keep)`` until ``total`` queries are done."""
+    done = 0
+    for batch in loader:
+        if done >= total:
+            return
+        padded, n = sharding.pad_rows(batch, batch_size)
+        n = min(n, total - done)
+        yield batch, padded, n
+        done += n
+
+
 def run_stage1(model, variables, config: ml_collections.ConfigDict, dataset: FrameDataset, mesh,
                batch_size: int, seed: int, max_queries: int = 0, progress: bool = True,
                frames: np.ndarray | None = None, stage2: RefinerStage | None = None) -> Predictions:
@@ -116,16 +133,10 @@ def run_stage1(model, variables, config: ml_collections.ConfigDict, dataset: Fra
         fine_vars = sharding.put_replicated(stage2.variables, mesh)
     keep = [f.name for f in dataclasses.fields(Predictions) if stage2 is not None or f.default is dataclasses.MISSING]
     out: dict[str, list] = {k: [] for k in keep}
-    n_frames = len(dataset) if frames is None else len(frames)
-    total = n_frames if not max_queries else min(max_queries, n_frames)
+    total = _query_count(dataset, frames, max_queries)
     bar = tqdm(total=total, desc=f"localize {dataset.split}", unit="query", dynamic_ncols=True, disable=not progress)
-    done = 0
     with stage1_loader(dataset, data_cfg, training=False, frames=frames) as loader:
-        for batch in loader:
-            if done >= total:
-                break
-            padded, n = sharding.pad_rows(batch, batch_size)
-            n = min(n, total - done)
+        for batch, padded, n in _padded_batches(loader, batch_size, total):
             keys = query_keys(seed, padded["frame_id"])
             dev = sharding.put_batch({**padded, "keys": keys}, mesh)
             t0 = time.perf_counter()
@@ -142,7 +153,6 @@ def run_stage1(model, variables, config: ml_collections.ConfigDict, dataset: Fra
                            stage2_ms=np.full(batch_size, 1e3 * (time.perf_counter() - t1) / batch_size))
             for k in keep:
                 out[k].append(np.asarray(row[k])[:n])
-            done += n
             bar.update(n)
     bar.close()
     return Predictions(**{k: np.concatenate(v) for k, v in out.items()})
@@ -160,15 +170,9 @@ def run_refiner_on_jitter(model: DenseRefiner, variables, stage1: Stage1Model, s
     tokens_fn = _tokens_fn(stage1, mesh)
     variables, stage1_vars = sharding.put_replicated((variables, stage1_vars), mesh)
     out: dict[str, list] = {"refined": [], "candidate": [], "true": [], "res": []}
-    n_frames = len(dataset) if frames is None else len(frames)
-    total = n_frames if not max_queries else min(max_queries, n_frames)
-    done = 0
+    total = _query_count(dataset, frames, max_queries)
     with stage2_loader(dataset, data_cfg, training=False, frames=frames) as loader:
-        for batch in loader:
-            if done >= total:
-                break
-            padded, n = sharding.pad_rows(batch, batch_size)
-            n = min(n, total - done)
+        for batch, padded, n in _padded_batches(loader, batch_size, total):
             dev = sharding.put_batch(padded, mesh)
             tokens = None if model.config.own_image_branch else tokens_fn(stage1_vars, dev["image"])
             fine = jax.device_get(fine_fn(variables, dev["image"], dev["local_map"][:, None], dev["candidate"][:, None],
@@ -177,7 +181,6 @@ def run_refiner_on_jitter(model: DenseRefiner, variables, stage1: Stage1Model, s
             out["candidate"].append(batch["candidate"][:n])
             out["true"].append(batch["pose"][:n])
             out["res"].append(batch["resolution"][:n])
-            done += n
     cat = {k: np.concatenate(v) for k, v in out.items()}
     return {name: (cat[name], cat["true"], cat["res"]) for name in ("refined", "candidate")}
 
