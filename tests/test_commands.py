@@ -40,7 +40,7 @@ def test_evaluate_writes_predictions_and_tables(trained_run, tiny_dataset, tmp_p
     s1 = summary["stage1"]
     assert s1["count"] == n and 0.0 <= s1["recall_le_1m"] <= 100.0
     assert s1["recall_lt_1m"] <= s1["recall_le_1m"] and s1["best_of_16_le_1m"] >= s1["recall_le_1m"]
-    assert "best_of_64_le_1m" not in s1 and "best-of-16 oracle" in (tmp_path / "ev" / "results.md").read_text()
+    assert "best_of_64_le_1m" not in s1 and "Best-of-16 particle oracle" in (tmp_path / "ev" / "results.md").read_text()
     assert 0.0 < summary["chance"]["recall_le_1m"] < 50.0
     assert (tmp_path / "ev" / "results.md").read_text().startswith("# ")
 
