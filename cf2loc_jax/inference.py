@@ -160,6 +160,16 @@ def model_input_crops(raw: jax.Array, representation: str) -> jax.Array:
     return jax.nn.one_hot(raw[..., 0].astype(jnp.int32), floorplan_lib.NUM_LABELS, dtype=jnp.float32)
 
 
+def candidate_crops(refiner: DenseRefiner, full_map: jax.Array, poses: jax.Array, resolution: float) -> jax.Array:
+    """The refiner's input crops ``[B, K, S, S, C]`` of ``full_map [B, H, W, 1]`` (grey levels or
+    labels) around ``poses [B, K, 3]`` px (:func:`crops.local_crops`, the official LPR)."""
+    c = refiner.config
+    border = floorplan_lib.LABEL_OTHER if c.representation == "onehot" else 255.0
+    cut = lambda m, p: crops.local_crops(m, p, resolution, c.crop_size_m, c.crop_out_size,  # noqa: E731
+                                         c.oriented_crop, c.representation == "onehot", border)
+    return model_input_crops(jax.vmap(cut)(full_map, poses), c.representation)
+
+
 class TwoStageOutput(NamedTuple):
     coarse: Stage1Output
     fine: Refined
@@ -188,10 +198,7 @@ def localize_two_stage(
     tokens = coarse.image_tokens
     if c.own_image_branch:
         tokens = refiner.apply(variables["refiner"], image, method=DenseRefiner.encode_image)
-    border = floorplan_lib.LABEL_OTHER if c.representation == "onehot" else 255.0
-    cut = lambda m, p: crops.local_crops(m, p, resolution, c.crop_size_m, c.crop_out_size,  # noqa: E731
-                                         c.oriented_crop, c.representation == "onehot", border)
-    local = model_input_crops(jax.vmap(cut)(full_map, coarse.modes), c.representation)
+    local = candidate_crops(refiner, full_map, coarse.modes, resolution)
     fine = refine(refiner, variables["refiner"], local, coarse.modes, coarse.mode_valid, wh, res, tokens)
     return TwoStageOutput(coarse, fine)
 

@@ -13,7 +13,7 @@ import statistics
 import time
 from typing import Callable
 
-AREAS = ("synthetic", "data", "kde", "stage1")
+AREAS = ("synthetic", "data", "kde", "stage1", "stage2")
 
 
 def machine() -> dict:

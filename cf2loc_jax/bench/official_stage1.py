@@ -97,6 +97,7 @@ class Official:
         self.model = PoseQueryDiffusionLocalizer(cfg).eval()
         self.state, _ = fixtures.randomize_state(self.model, np.random.default_rng(SEED))
         self._fixed_randn = fixtures.fixed_randn
+        self._fixtures, self._tmp, self.seed = fixtures, tmp, SEED  # for subclasses (official_stage2)
         self.torch = torch
         return self
 

@@ -170,7 +170,7 @@ class Compiled:
 
 
 def random_variables(model, batch: dict, seed: int = SEED) -> Any:
-    """Seeded variables without compiling ``init``: normal / sqrt(fan_in), BN variances in [0.5, 1.5]."""
+    """Seeded stage-1 variables without compiling ``init`` (:func:`random_like`)."""
     import jax
     import jax.numpy as jnp
 
@@ -178,6 +178,13 @@ def random_variables(model, batch: dict, seed: int = SEED) -> Any:
         functools.partial(model.init, train=False), jax.random.PRNGKey(0), batch["image"], batch["floorplan"],
         jnp.zeros((1, 1, 4)), jnp.zeros((1, 1), jnp.int32), batch["wh"], batch["resolution"],
     )
+    return random_like(shapes, seed)
+
+
+def random_like(shapes: Any, seed: int = SEED) -> Any:
+    """Seeded arrays for a tree of shapes: normal / sqrt(fan_in), BN variances in [0.5, 1.5]."""
+    import jax
+
     rng = np.random.default_rng(seed)
 
     def fill(path, leaf):
@@ -442,13 +449,14 @@ def memory_worker(config_name: str) -> dict:
     return {"peak_rss_mb": _peak_rss_mb(), "peak_rss_mb_after_imports": before, "end_to_end_xla": e2e.memory()}
 
 
-def _run_worker(args: list[str], settings: str) -> dict:
+def _run_worker(args: list[str], settings: str, module: str = "cf2loc_jax.bench.stage1") -> dict:
+    """Run ``python -m module --out FILE --settings S ARGS`` in a fresh process; its JSON result."""
     env = dict(os.environ)
     if settings == "tuned":
         env["XLA_FLAGS"] = runtime.merge_xla_flags(env.get("XLA_FLAGS", ""))
     with tempfile.TemporaryDirectory(prefix="cf2loc_bench_stage1_") as tmp:
         out = os.path.join(tmp, "result.json")
-        cmd = [sys.executable, "-m", "cf2loc_jax.bench.stage1", "--out", out, "--settings", settings] + args
+        cmd = [sys.executable, "-m", module, "--out", out, "--settings", settings] + args
         subprocess.run(cmd, cwd=ROOT, env=env, check=True)
         with open(out) as f:
             return json.load(f)
