@@ -54,7 +54,9 @@ def stage1_base() -> ml_collections.ConfigDict:
 
     c.data = _dataclass_dict(DataConfig())
     c.model = _dataclass_dict(Stage1Config())
+    del c.model.vit.matmul_dtype  # not architecture: set by c.precision
     c.model.dav2_checkpoint = ""  # depth_anything_v2_vits.pth; "" = random ViT (tests, CPU configs)
+    c.precision = "fp32"  # fp32 (parity) | bf16: the ViT's matmuls in bfloat16, fp32 accumulation
 
     c.diffusion = ml_collections.ConfigDict()
     c.diffusion.train_steps = 1000  # T
@@ -160,8 +162,23 @@ def _build(cls, section: ml_collections.ConfigDict | dict, name: str, drop: tupl
         raise InputError(f"config.{name}: {e}")
 
 
+PRECISIONS = {"fp32": "float32", "bf16": "bfloat16"}  # config.precision -> the ViT's matmul dtype
+
+
+def _with_precision(cfg, config: ml_collections.ConfigDict):
+    """``cfg`` (a Stage1Config) with the ViT matmul dtype of ``config.precision`` (default fp32).
+
+    Reduced precision trades accuracy for speed (bf16 matmuls run on AMX where the CPU has it,
+    and on GPU tensor cores): off by default, measured in benchmarks/RESULTS.md (stage2 area)."""
+    precision = config.get("precision", "fp32")
+    if precision not in PRECISIONS:
+        raise InputError(f"config.precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+    return dataclasses.replace(cfg, vit=dataclasses.replace(cfg.vit, matmul_dtype=PRECISIONS[precision]))
+
+
 def model_config(config: ml_collections.ConfigDict):
-    """The typed architecture: :class:`Stage1Config` (stage 1) or :class:`RefinerConfig` (stage 2)."""
+    """The typed architecture: :class:`Stage1Config` (stage 1) or :class:`RefinerConfig` (stage 2),
+    with the runtime ``config.precision`` applied to the ViT."""
     if config.get("stage", 1) == 2:
         from cf2loc_jax.refiner import RefinerConfig
         from cf2loc_jax.stage1 import Stage1Config
@@ -170,11 +187,12 @@ def model_config(config: ml_collections.ConfigDict):
         image = model.pop("image", None)
         cfg = _build(RefinerConfig, model, "model")
         if image is not None:  # a converted checkpoint's own image branch
-            cfg = dataclasses.replace(cfg, image=_build(Stage1Config, image, "model.image", drop=("dav2_checkpoint",)))
+            image_cfg = _build(Stage1Config, image, "model.image", drop=("dav2_checkpoint",))
+            cfg = dataclasses.replace(cfg, image=_with_precision(image_cfg, config))
         return cfg
     from cf2loc_jax.stage1 import Stage1Config
 
-    return _build(Stage1Config, config.model, "model", drop=("dav2_checkpoint",))
+    return _with_precision(_build(Stage1Config, config.model, "model", drop=("dav2_checkpoint",)), config)
 
 
 def data_config(config: ml_collections.ConfigDict, batch_size: int | None = None):

@@ -95,6 +95,38 @@ def training_step_rate(config_file: str = "s3d.py", batch: int = BATCH, steps: i
             "steps": steps}
 
 
+def training_step_memory(config_file: str = "s3d.py", batch: int = BATCH) -> dict:
+    """XLA's buffer sizes and FLOP count of the stage-1 update step of ``configs/CONFIG_FILE``
+    (compiled, not run), with the ViT frozen (the default) and, for comparison, trained.
+
+    A frozen backbone keeps no activations for a backward pass and costs none: its temporaries
+    and FLOPs must stay near the forward pass's (``vit_forward``), well below the trained ViT's."""
+    import functools
+
+    import jax
+
+    from cf2loc_jax import configlib, experiment, train
+    from cf2loc_jax.bench.stage1 import Compiled
+
+    out = {"config": config_file, "batch": batch}
+    for name, frozen in (("frozen_vit", True), ("trained_vit", False)):
+        config = configlib.load(ROOT / "configs" / config_file, [
+            f"--config.data.batch_size={batch}", "--config.model.dav2_checkpoint=",
+            f"--config.model.freeze_image_backbone={frozen}"])
+        model = experiment.build_model(config)
+        state, tx = train.create_state(model, config, jax.random.PRNGKey(0), 1000)
+        lr_fn = train.lr_schedule(config.optim, 1000, config.train.epochs, config.train.max_steps)
+        host = experiment.example_batch(config, batch)
+        step = functools.partial(train.train_step, loss_fn=train.stage1_loss_fn(model, config), tx=tx, lr_fn=lr_fn)
+        c = Compiled(step, state, host, {})
+        out[name] = dict(c.memory(), gflops=round(c.flops / 1e9, 1), compile_s=round(c.compile_s, 1))
+        if frozen:
+            vit = Compiled(lambda v, im: model.apply(v, im, method=type(model).backbone_features),
+                           {"params": state.params}, host["image"])
+            out["vit_forward"] = dict(vit.memory(), gflops=round(vit.flops / 1e9, 1))
+    return out
+
+
 def _training_step_in_child(steps: int) -> dict:
     """:func:`training_step_rate` in a fresh process: the tuned XLA flags apply only before JAX starts."""
     code = f"import json; from cf2loc_jax.bench import data; print(json.dumps(data.training_step_rate(steps={steps})))"

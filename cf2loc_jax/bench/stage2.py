@@ -27,6 +27,10 @@ our program (the sampler's loop body counted ``steps`` times); ``flop_bound_ms``
 1024^3 fp32 matmul rate measured in the same rounds; ``parity``: the official and our final
 pose from the same weights and initial particles.
 
+``ours_bf16``: the same query with ``precision = "bf16"`` (the ViT's matmuls in bfloat16 with
+fp32 accumulation; off by default), its time, speed-up and ``bf16_vs_fp32_difference`` (max
+difference of the particles and the final pose against fp32, same weights and noise).
+
 Targets (issue 9): the official end to end at least 2.5x ours; ours at most 1.2x its FLOP bound.
 """
 
@@ -62,6 +66,8 @@ HEADLINE = (
     ("coarse-to-fine end to end, official", "results/official/end_to_end/median_ms", "ms", ""),
     ("official / ours, end to end", "results/targets/speedup/value", "x", ">= 2.5"),
     ("end to end / FLOP bound", "results/targets/end_to_end_vs_flop_bound/value", "x", "<= 1.2"),
+    ("end to end, ours, precision=bf16 (off by default)", "results/ours_bf16/end_to_end/median_ms", "ms", ""),
+    ("official / ours bf16, end to end", "results/ours_bf16/speedup_vs_official", "x", ""),
 )
 
 
@@ -100,12 +106,7 @@ def our_pieces(s1_config, refiner_config, sampler, v1, vr, x: dict) -> dict[str,
     p["refiner"] = bench1.Compiled(functools.partial(inference.refine, refiner), vr, local, coarse.modes,
                                    coarse.mode_valid, x["wh"], x["resolution"], coarse.image_tokens)
 
-    def two_stage(v, image, floorplan, fmap, wh, keys):
-        return inference.localize_two_stage(stage1, refiner, v, image, floorplan, fmap, wh, res, keys, sampler)
-
-    variables = {"stage1": v1, "refiner": vr}
-    p["end_to_end"] = bench1.Compiled(two_stage, variables, x["image"], x["floorplan"], x["full_map"], x["wh"],
-                                      x["keys"])
+    p["end_to_end"] = two_stage(s1_config, refiner_config, sampler, v1, vr, x)
     # XLA counts a loop body once: add the other sampler steps' denoiser calls.
     def context(v, image, floorplan, wh, r):
         return stage1.apply(v, stage1.apply(v, image, floorplan, method=Stage1Model.encode), wh, r,
@@ -117,6 +118,39 @@ def our_pieces(s1_config, refiner_config, sampler, v1, vr, x: dict) -> dict[str,
                            np.zeros((1, sampler.num_particles), np.int32), ctx)
     p["end_to_end"].flops += step.flops * (sampler.num_steps - 1)
     return p
+
+
+def two_stage(s1_config, refiner_config, sampler, v1, vr, x: dict) -> bench1.Compiled:
+    """:func:`cf2loc_jax.inference.localize_two_stage` compiled for the query ``x`` (the ViT's
+    matmul precision is ``s1_config.precision``)."""
+    from cf2loc_jax import experiment, inference
+    from cf2loc_jax.refiner import DenseRefiner
+
+    stage1, refiner = experiment.build_model(s1_config), DenseRefiner(refiner_config)
+    res = float(x["resolution"][0])
+
+    def fn(v, image, floorplan, fmap, wh, keys):
+        return inference.localize_two_stage(stage1, refiner, v, image, floorplan, fmap, wh, res, keys, sampler)
+
+    return bench1.Compiled(fn, {"stage1": v1, "refiner": vr}, x["image"], x["floorplan"], x["full_map"], x["wh"],
+                           x["keys"])
+
+
+def _pose_difference(a, b) -> dict:
+    """Max |a - b| of two :class:`TwoStageOutput` s: particles and final pose (px, degrees)."""
+    import jax
+
+    from cf2loc_jax import geometry
+
+    a, b = jax.device_get((a, b))
+    pa, pb = np.asarray(a.coarse.particles), np.asarray(b.coarse.particles)
+    fa, fb = np.asarray(a.fine.pose), np.asarray(b.fine.pose)
+    return {
+        "particles_xy_px": float(np.max(np.abs(pa[..., :2] - pb[..., :2]))),
+        "particles_theta_deg": float(np.degrees(np.max(np.abs(geometry.wrap_angle(pa[..., 2] - pb[..., 2]))))),
+        "pose_xy_px": float(np.max(np.abs(fa[..., :2] - fb[..., :2]))),
+        "pose_theta_deg": float(np.degrees(np.max(np.abs(geometry.wrap_angle(fa[..., 2] - fb[..., 2]))))),
+    }
 
 
 def _variables(official, s1_config, refiner_config, x):
@@ -178,7 +212,12 @@ def worker(quick: bool) -> dict:
             r_config = type(r_config).from_official(official.refiner_config)
         v1, vr = _variables(official, s1_config, r_config, x)
         ours = our_pieces(s1_config, r_config, sampler, v1, vr, x)
+        bf16_config = s1_config.copy_and_resolve_references()
+        bf16_config.precision = "bf16"
+        bf16 = two_stage(bf16_config, r_config, sampler, v1, vr, x)
+        results["bf16_vs_fp32_difference"] = _pose_difference(bf16(), ours["end_to_end"]())
         fns = {f"ours/{k}": c for k, c in ours.items()}
+        fns["ours_bf16/end_to_end"] = bf16
         fns["matmul"] = bench1._matmul_probe()
         if official is not None:
             ox = official.inputs(x["image"], x["floorplan"], x["wh"])
@@ -193,6 +232,10 @@ def worker(quick: bool) -> dict:
     bound = [flops / (r * 1e9) * 1e3 for r in rate]
     results["ours"] = {k: dict(bench1._summary(times[f"ours/{k}"]), compile_s=round(c.compile_s, 2))
                        for k, c in ours.items()}
+    results["ours_bf16"] = {"end_to_end": dict(bench1._summary(times["ours_bf16/end_to_end"]),
+                                               compile_s=round(bf16.compile_s, 2)),
+                            "vs_fp32": round(bench1._paired_ratio(times["ours_bf16/end_to_end"],
+                                                                  times["ours/end_to_end"]), 3)}
     results["flops"] = {"end_to_end": flops, "crop": ours["crop"].flops, "refiner": ours["refiner"].flops}
     results["matmul_gflops"] = round(statistics.median(rate), 1)
     results["flop_bound_ms"] = round(statistics.median(bound), 1)
@@ -204,6 +247,8 @@ def worker(quick: bool) -> dict:
                                if k.startswith("official/")}
         results["ours_vs_official"] = {k: round(bench1._paired_ratio(times[f"ours/{k}"], times[f"official/{k}"]), 3)
                                        for k in ours}
+        results["ours_bf16"]["speedup_vs_official"] = round(
+            bench1._paired_ratio(times["official/end_to_end"], times["ours_bf16/end_to_end"]), 3)
         speedup = round(bench1._paired_ratio(times["official/end_to_end"], times["ours/end_to_end"]), 3)
         targets["speedup"] = {"value": speedup, "target": TARGET_SPEEDUP, "met": speedup >= TARGET_SPEEDUP}
         results["official_vs_flop_bound"] = round(bench1._paired_ratio(times["official/end_to_end"], bound), 3)

@@ -50,6 +50,14 @@ def kaiming_normal_fan_out(key, shape, dtype=jnp.float32):
     return jax.random.normal(key, shape, dtype) * math.sqrt(2.0 / (c_out * kh * kw))
 
 
+def matmul(a: jax.Array, b: jax.Array, dtype: str = "float32") -> jax.Array:
+    """``a @ b`` with both inputs rounded to ``dtype`` and the products accumulated in float32
+    (``"float32"``: the plain fp32 matmul). The reduced-precision path of ``precision=bf16``."""
+    if dtype == "float32":
+        return jnp.matmul(a, b)
+    return jnp.matmul(a.astype(dtype), b.astype(dtype), preferred_element_type=jnp.float32)
+
+
 class Linear(nn.Module):
     """``nn.Linear``: kernel ``[in, out]`` (the transpose of PyTorch's weight), PyTorch init."""
 
@@ -57,6 +65,7 @@ class Linear(nn.Module):
     use_bias: bool = True
     kernel_init: Initializer | None = None
     bias_init: Initializer | None = None
+    matmul_dtype: str = "float32"  # reduced-precision inputs (fp32 accumulation): :func:`matmul`
 
     @nn.compact
     def weights(self, fan_in: int) -> tuple[jax.Array, jax.Array | None]:
@@ -74,7 +83,7 @@ class Linear(nn.Module):
 
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel, bias = self.weights(x.shape[-1])
-        y = jnp.matmul(x, kernel)
+        y = matmul(x, kernel, self.matmul_dtype)
         return y if bias is None else y + bias
 
 

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from cf2loc_jax.encoders import interpolate
-from cf2loc_jax.encoders.layers import LayerNorm, Linear, gelu, merge_heads
+from cf2loc_jax.encoders.layers import LayerNorm, Linear, gelu, matmul, merge_heads
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,6 +35,9 @@ class ViTConfig:
     pos_grid: int = 37  # stored position-embedding grid: img_size 518 / patch 14
     interpolate_offset: float = 0.1
     ln_eps: float = 1e-6
+    # Not architecture: the inputs' dtype of every matmul ("float32" = parity; "bfloat16" with
+    # fp32 accumulation: the config's ``precision = "bf16"``, set by experiment.model_config).
+    matmul_dtype: str = "float32"
 
     @property
     def mlp_dim(self) -> int:
@@ -75,18 +78,19 @@ class Attention(nn.Module):
 
     dim: int
     num_heads: int
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         b, n, c = x.shape
-        h = self.num_heads
+        h, dt = self.num_heads, self.matmul_dtype
         init = trunc_normal(0.02)
-        qkv = Linear(3 * c, kernel_init=init, bias_init=nn.initializers.zeros, name="qkv")(x)
+        qkv = Linear(3 * c, kernel_init=init, bias_init=nn.initializers.zeros, matmul_dtype=dt, name="qkv")(x)
         qkv = qkv.reshape(b, n, 3, h, c // h).transpose(2, 0, 3, 1, 4)
         q, k, v = qkv[0] * ((c // h) ** -0.5), qkv[1], qkv[2]
-        probs = jax.nn.softmax(jnp.matmul(q, jnp.swapaxes(k, -1, -2)), axis=-1)
-        out = merge_heads(jnp.matmul(probs, v))
-        return Linear(c, kernel_init=init, bias_init=nn.initializers.zeros, name="proj")(out)
+        probs = jax.nn.softmax(matmul(q, jnp.swapaxes(k, -1, -2), dt), axis=-1)
+        out = merge_heads(matmul(probs, v, dt))
+        return Linear(c, kernel_init=init, bias_init=nn.initializers.zeros, matmul_dtype=dt, name="proj")(out)
 
 
 class Block(nn.Module):
@@ -102,11 +106,12 @@ class Block(nn.Module):
         zeros = nn.initializers.zeros
         ls1 = self.param("ls1_gamma", nn.initializers.ones, (d,))
         ls2 = self.param("ls2_gamma", nn.initializers.ones, (d,))
-        h = Attention(d, cfg.num_heads, name="attn")(LayerNorm(cfg.ln_eps, name="norm1")(x))
+        dt = cfg.matmul_dtype
+        h = Attention(d, cfg.num_heads, dt, name="attn")(LayerNorm(cfg.ln_eps, name="norm1")(x))
         x = x + h * ls1
         h = LayerNorm(cfg.ln_eps, name="norm2")(x)
-        h = gelu(Linear(cfg.mlp_dim, kernel_init=init, bias_init=zeros, name="fc1")(h))
-        h = Linear(d, kernel_init=init, bias_init=zeros, name="fc2")(h)
+        h = gelu(Linear(cfg.mlp_dim, kernel_init=init, bias_init=zeros, matmul_dtype=dt, name="fc1")(h))
+        h = Linear(d, kernel_init=init, bias_init=zeros, matmul_dtype=dt, name="fc2")(h)
         return x + h * ls2
 
 
@@ -132,7 +137,7 @@ class DinoViT(nn.Module):
         kernel = self.param("patch_embed_kernel", nn.initializers.lecun_normal(), (p, p, 3, d))
         bias = self.param("patch_embed_bias", nn.initializers.zeros, (d,))
         patches = image.reshape(b, grid[0], p, grid[1], p, 3).transpose(0, 1, 3, 2, 4, 5)
-        tokens = jnp.matmul(patches.reshape(b, grid[0] * grid[1], p * p * 3), kernel.reshape(-1, d))
+        tokens = matmul(patches.reshape(b, grid[0] * grid[1], p * p * 3), kernel.reshape(-1, d), cfg.matmul_dtype)
         tokens = tokens + bias
 
         pos = pos_embed[0]
