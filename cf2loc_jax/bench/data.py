@@ -153,6 +153,8 @@ def run(quick: bool) -> dict:
         }
     training = _training_step_in_child(1 if quick else 3)
     results["training_step"] = training
+    if not quick:  # two official-size compiles (~2 minutes): the frozen ViT keeps no backward
+        results["training_step_memory"] = training_step_memory()
     results["loader_vs_training"] = round(results[f"stage1_{WORKERS}_workers"]["samples_per_s"] / training["samples_per_s"], 1)
     return {
         "results": results,

@@ -140,16 +140,16 @@ def _pose_difference(a, b) -> dict:
     """Max |a - b| of two :class:`TwoStageOutput` s: particles and final pose (px, degrees)."""
     import jax
 
-    from cf2loc_jax import geometry
 
     a, b = jax.device_get((a, b))
+    turn = lambda d: np.abs(np.angle(np.exp(1j * d)))  # noqa: E731  |difference| in [0, pi]
     pa, pb = np.asarray(a.coarse.particles), np.asarray(b.coarse.particles)
     fa, fb = np.asarray(a.fine.pose), np.asarray(b.fine.pose)
     return {
         "particles_xy_px": float(np.max(np.abs(pa[..., :2] - pb[..., :2]))),
-        "particles_theta_deg": float(np.degrees(np.max(np.abs(geometry.wrap_angle(pa[..., 2] - pb[..., 2]))))),
+        "particles_theta_deg": float(np.degrees(np.max(turn(pa[..., 2] - pb[..., 2])))),
         "pose_xy_px": float(np.max(np.abs(fa[..., :2] - fb[..., :2]))),
-        "pose_theta_deg": float(np.degrees(np.max(np.abs(geometry.wrap_angle(fa[..., 2] - fb[..., 2]))))),
+        "pose_theta_deg": float(np.degrees(np.max(turn(fa[..., 2] - fb[..., 2])))),
     }
 
 
