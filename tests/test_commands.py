@@ -101,10 +101,14 @@ def test_wrong_stage_and_mismatched_checkpoint_are_refused(trained_run, tmp_path
     other = tmp_path / "other"
     shutil.copytree(run, other)
     c = checkpoints.read_config(str(other))
-    c.stage = 2
+    c.stage = 2  # a stage-1 model labelled as a refiner: it names no stage-1 run
     checkpoints.write_config(str(other), c)
     code, err = _main_exit(evaluate.main, ["--checkpoint", str(other)], capsys)
-    assert code == 2 and "stage-2" in err[0]
+    assert code == 2 and len(err) == 1 and "refiner checkpoint without its stage-1 run" in err[0]
+    c.stage = 3
+    checkpoints.write_config(str(other), c)
+    code, err = _main_exit(evaluate.main, ["--checkpoint", str(other)], capsys)
+    assert code == 2 and "unknown model stage" in err[0]
     c.stage = 1
     c.model.feature_dim = 48
     checkpoints.write_config(str(other), configlib.apply_overrides(c, []))
