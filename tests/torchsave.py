@@ -9,6 +9,11 @@ storage per tensor under ``<name>/data/<key>``, and ``<name>/version``, ``<name>
 
 NumPy arrays anywhere in ``obj`` become tensors; ``test_torchsave_matches_torch_load`` checks
 that ``torch.load`` reads the result back identically.
+
+Hostile files for the reader's tests: :class:`Call` pickles as a call of any global (``os.system``,
+``builtins.eval``, ...), :class:`RawTensor` as a tensor with any offset, size, stride and declared
+storage size, ``save(..., entries=...)`` adds arbitrary zip entries (``../`` names), and
+:func:`set_declared_size` rewrites an entry's declared size in the zip's directory.
 """
 
 from __future__ import annotations
@@ -48,8 +53,27 @@ class _Global:
 
 
 class _Storage:
-    def __init__(self, key: str, array: np.ndarray):
+    def __init__(self, key: str, array: np.ndarray, numel: int | None = None):
         self.key, self.array = key, array
+        self.numel = array.size if numel is None else numel  # what the pickle declares
+
+
+class Call:
+    """Pickles as ``module.name(*args)`` without importing ``module``: a hostile payload."""
+
+    def __init__(self, module: str, name: str, *args: Any):
+        self.module, self.name, self.args = module, name, args
+
+    def __reduce__(self):
+        return _Global(self.module, self.name), self.args
+
+
+class RawTensor:
+    """A tensor with a chosen ``offset``/``size``/``stride`` over the flat storage ``data``, whose
+    persistent id declares ``numel`` elements (default: what ``data`` holds)."""
+
+    def __init__(self, data: np.ndarray, offset: int, size: tuple, stride: tuple, numel: int | None = None):
+        self.data, self.offset, self.size, self.stride, self.numel = data, offset, size, stride, numel
 
 
 class _Tensor:
@@ -74,7 +98,7 @@ class _Writer(pickle._Pickler):  # the pure-Python pickler lets GLOBAL be writte
 
     def persistent_id(self, obj):
         if isinstance(obj, _Storage):
-            return ("storage", _Global("torch", _STORAGE_TYPES[obj.array.dtype]), obj.key, "cpu", obj.array.size)
+            return ("storage", _Global("torch", _STORAGE_TYPES[obj.array.dtype]), obj.key, "cpu", obj.numel)
         return None
 
 
@@ -84,6 +108,11 @@ def _tensors(obj: Any, storages: list[_Storage]) -> Any:
         storage = _Storage(str(len(storages)), np.array(obj, dtype=obj.dtype.newbyteorder("<"), order="C"))
         storages.append(storage)
         return _Tensor(storage)
+    if isinstance(obj, RawTensor):
+        storage = _Storage(str(len(storages)), np.ascontiguousarray(obj.data).ravel(), obj.numel)
+        storages.append(storage)
+        hooks = collections.OrderedDict()
+        return Call("torch._utils", "_rebuild_tensor_v2", storage, obj.offset, obj.size, obj.stride, False, hooks)
     if isinstance(obj, dict):
         return type(obj)((k, _tensors(v, storages)) for k, v in obj.items())
     if isinstance(obj, (list, tuple)):
@@ -101,8 +130,9 @@ def _write_aligned(archive: zipfile.ZipFile, name: str, data: bytes) -> None:
     archive.writestr(info, data)
 
 
-def save(obj: Any, path: str | os.PathLike) -> None:
-    """``torch.save(obj, path)`` for plain containers, numbers, strings and NumPy arrays."""
+def save(obj: Any, path: str | os.PathLike, entries: dict[str, bytes] | None = None) -> None:
+    """``torch.save(obj, path)`` for plain containers, numbers, strings and NumPy arrays
+    (and :class:`Call` / :class:`RawTensor`); ``entries``: extra raw zip entries."""
     path = os.fspath(path)
     name = os.path.splitext(os.path.basename(path))[0] or "archive"
     storages: list[_Storage] = []
@@ -117,3 +147,22 @@ def save(obj: Any, path: str | os.PathLike) -> None:
         for s in storages:
             _write_aligned(archive, f"{name}/data/{s.key}", s.array.tobytes())
         _write_aligned(archive, f"{name}/version", b"3\n")
+        for entry, data in (entries or {}).items():
+            _write_aligned(archive, entry, data)
+
+
+def set_declared_size(path: str | os.PathLike, entry: str, size: int) -> None:
+    """Rewrite the uncompressed size that the zip's central directory declares for ``entry``."""
+    with open(path, "rb") as f:
+        raw = bytearray(f.read())
+    name = entry.encode()
+    at = raw.find(b"PK\x01\x02")  # the first central directory header
+    while at >= 0:
+        name_len = struct.unpack_from("<H", raw, at + 28)[0]
+        if raw[at + 46:at + 46 + name_len] == name:
+            struct.pack_into("<I", raw, at + 24, size)
+            with open(path, "wb") as f:
+                f.write(bytes(raw))
+            return
+        at = raw.find(b"PK\x01\x02", at + 4)
+    raise KeyError(entry)
