@@ -2,13 +2,15 @@
 
 ``load(path, overrides)`` imports the file, calls ``get_config()`` and applies command-line
 overrides ``--config.a.b=value``. Values are parsed as YAML scalars/lists and must keep the
-field's type; an unknown key or a wrong type is an :class:`InputError` (one line, exit 2).
+field's type; an unknown key, a wrong type, a non-finite number or a value out of its range
+(:func:`cf2loc_jax.validate.check_config`) is an :class:`InputError` (one line, exit 2).
 """
 
 from __future__ import annotations
 
 import difflib
 import importlib.util
+import inspect
 import json
 import os
 from typing import Any, Iterable
@@ -16,6 +18,7 @@ from typing import Any, Iterable
 import ml_collections
 import yaml
 
+from cf2loc_jax import validate
 from cf2loc_jax.errors import InputError
 
 def load_file(path: str | os.PathLike, arg: str | None = None) -> ml_collections.ConfigDict:
@@ -29,9 +32,19 @@ def load_file(path: str | os.PathLike, arg: str | None = None) -> ml_collections
         spec.loader.exec_module(module)  # type: ignore[union-attr]
     except Exception as e:  # a broken config file is the user's input
         raise InputError(f"cannot import config: {type(e).__name__}: {e}", path)
-    if not hasattr(module, "get_config"):
+    if not callable(getattr(module, "get_config", None)):
         raise InputError("config file has no get_config()", path)
-    config = module.get_config(arg) if arg is not None else module.get_config()
+    if arg is not None:
+        try:
+            inspect.signature(module.get_config).bind(arg)
+        except TypeError:
+            raise InputError(f"get_config() takes no argument, but {path}:{arg} passes {arg!r}", path) from None
+        except ValueError:
+            pass  # no signature to inspect: let the call decide
+    try:
+        config = module.get_config(arg) if arg is not None else module.get_config()
+    except Exception as e:  # the config file is the user's input
+        raise InputError(f"get_config({'' if arg is None else repr(arg)}) failed: {type(e).__name__}: {e}", path)
     if not isinstance(config, ml_collections.ConfigDict):
         raise InputError("get_config() must return an ml_collections.ConfigDict", path)
     return config
@@ -97,6 +110,7 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Iterable[str])
             node = node[p]
         with node.unlocked():
             node[leaf] = _coerce(key, node[leaf], raw)
+    validate.check_config(config)
     config.lock()
     return config
 
@@ -105,7 +119,7 @@ def load(path: str | os.PathLike, overrides: Iterable[str] = ()) -> ml_collectio
     """``get_config()`` of ``path`` (``path:arg`` passes ``arg``) with overrides applied."""
     path = os.fspath(path)
     arg = None
-    if ":" in os.path.basename(path):
+    if ":" in os.path.basename(path) and not os.path.isfile(path):
         path, arg = path.rsplit(":", 1)
     return apply_overrides(load_file(path, arg), overrides)
 

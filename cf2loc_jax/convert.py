@@ -34,7 +34,7 @@ import ml_collections
 import numpy as np
 import yaml
 
-from cf2loc_jax import checkpoints, diffusion, experiment, torch_checkpoint, weights
+from cf2loc_jax import checkpoints, diffusion, experiment, torch_checkpoint, validate, weights
 from cf2loc_jax.data.layouts import Layout, get_layout
 from cf2loc_jax.encoders.vit import ViTConfig
 from cf2loc_jax.errors import ArgumentParser, InputError, cli
@@ -417,10 +417,9 @@ def _max_abs_diff(a: Any, b: Any) -> float:
 
 
 def _check_out(out: str, overwrite: bool) -> None:
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise InputError("exists and is not a directory", out)
-    if os.path.isdir(out) and os.listdir(out) and not overwrite:
-        raise InputError("exists and is not empty (pass --overwrite to replace it)", out)
+    """--overwrite replaces a run directory (one with config.json), never another folder."""
+    validate.output_dir(out, "--out", must_be_empty=True, overwrite=overwrite,
+                        replaceable=lambda p: os.path.isfile(os.path.join(p, checkpoints.CONFIG_FILE)))
 
 
 def _fresh_dir(prefix: str) -> str:

@@ -23,7 +23,7 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
-from cf2loc_jax import experiment, metrics, runtime, sharding
+from cf2loc_jax import experiment, metrics, runtime, sharding, validate
 from cf2loc_jax.data.layouts import FrameDataset
 from cf2loc_jax.data.pipeline import stage1_loader
 from cf2loc_jax.errors import ArgumentParser, cli
@@ -194,6 +194,12 @@ def main(argv: list[str] | None = None) -> None:
     bad = [a for a in rest if not a.startswith("--config.")]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)}")
+    validate.at_least(args.batch_size, 0, "--batch-size")
+    validate.at_least(args.max_queries, 0, "--max-queries")
+    for flag, value in (("--steps", args.steps), ("--particles", args.particles)):
+        if value is not None:
+            validate.at_least(value, 1, flag)
+    validate.output_dir(args.out or os.path.join(args.checkpoint, f"eval_{args.split}"), "--out")
     extra = [f"--config.dataset.root={args.root}"] if args.root else []
     extra += [f"--config.dataset.layout={args.layout}"] if args.layout else []
     extra += [f"--config.diffusion.sample_steps={args.steps}"] if args.steps else []

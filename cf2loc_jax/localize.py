@@ -23,7 +23,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from cf2loc_jax import experiment, floorplan, geometry, runtime, viz
+from cf2loc_jax import experiment, floorplan, geometry, runtime, validate, viz
 from cf2loc_jax.data.layouts import gray_of, read_map_file, read_rgb
 from cf2loc_jax.data.transforms import floorplan_input, prepare_image
 from cf2loc_jax.errors import ArgumentParser, InputError, cli
@@ -132,10 +132,15 @@ def main(argv: list[str] | None = None) -> None:
     bad = [a for a in rest if not a.startswith("--config.")]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)}")
+    if args.resolution is not None:
+        validate.positive(args.resolution, "--resolution")
+    if args.true_pose:
+        validate.finite_all(args.true_pose, "--true-pose")
+    out = args.out or os.path.splitext(os.path.basename(args.image))[0] + "_localized.png"  # never into a dataset
+    validate.output_file(out, "--out", inputs=(args.image, args.floorplan))
     result = localize(args.image, args.floorplan, args.checkpoint, args.resolution, args.seed, tuple(rest),
                       args.map_frame)
     background, photo, particles, modes, pose = result.pop("_picture")
-    out = args.out or os.path.splitext(os.path.basename(args.image))[0] + "_localized.png"  # never into a dataset
     picture = viz.draw_localization(background, result["resolution"], particles=particles, modes=modes, pose=pose,
                                     true_pose=np.asarray(args.true_pose) if args.true_pose else None, photo=photo)
     viz.write_png(out, picture)

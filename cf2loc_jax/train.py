@@ -32,6 +32,7 @@ from cf2loc_jax import checkpoints, configlib, diffusion, evaluate, experiment, 
 from cf2loc_jax.data.pipeline import stage1_loader
 from cf2loc_jax.errors import ArgumentParser, InputError, cli
 from cf2loc_jax.stage1 import Stage1Model
+from cf2loc_jax.validate import output_dir
 
 
 INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
@@ -314,6 +315,7 @@ def main(argv: list[str] | None = None) -> None:
     bad = [a for a in rest if not a.startswith("--config.")]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)}")
+    output_dir(args.workdir, "--workdir")
     config = configlib.load(args.config, rest)
     runtime.configure_cli()
     result = train_and_evaluate(config, args.workdir, progress=not args.no_progress)

@@ -12,28 +12,25 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-import math
 import os
 import sys
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
 from tqdm import tqdm
 
-from cf2loc_jax import errors, floorplan
+from cf2loc_jax import errors, validate
 from cf2loc_jax.data.layouts import (
     FrameDataset,
     Problem,
-    Scene,
     get_layout,
     image_size,
+    pose_problems,
     read_rgb,
     read_splits,
     scan_split,
 )
 
-WALL_GRAY_BELOW = 128  # official prepare_zind ray cast: a pixel < 128 is a wall
 DEFAULT_NUM_RAYS = 40
 
 
@@ -74,25 +71,6 @@ def _relative(path: str, root: str) -> str:
         return os.path.relpath(path, root)
     except ValueError:
         return path
-
-
-def pose_problems(scene: Scene, map_gray: np.ndarray, labels: np.ndarray | None, colour_map: bool) -> list[Problem]:
-    """Poses outside the map, or on a wall pixel (gray < 128; the wall class for colour maps)."""
-    h, w = map_gray.shape
-    pose_path = str(Path(scene.dir) / scene.layout.pose_file)
-    found = []
-    for (x, y, _), line in zip(scene.poses, scene.pose_lines):
-        if not (0.0 <= x < w and 0.0 <= y < h):
-            found.append(Problem(scene.name, pose_path, f"pose ({x:.1f}, {y:.1f}) px outside the {w}x{h} px map", line))
-            continue
-        r, c = int(math.floor(y)), int(math.floor(x))
-        if colour_map and labels is not None:
-            on_wall = labels[r, c] == floorplan.LABEL_WALL
-        else:
-            on_wall = map_gray[r, c] < WALL_GRAY_BELOW
-        if on_wall:
-            found.append(Problem(scene.name, pose_path, f"pose ({x:.1f}, {y:.1f}) px lies on a wall pixel", line))
-    return found
 
 
 def _verify_image(path: str, scene: str, decode: bool) -> Problem | None:
@@ -137,7 +115,7 @@ def check_dataset(
             report.rows += [(split, p) for p in problems]
             if not scenes:
                 continue
-            ds = FrameDataset(root, spec, split, scenes, map_cache_size=1)
+            ds = FrameDataset(root, spec, split, scenes, map_cache_size=1, check_poses=False)  # reported below
             report.scenes += len(scenes)
             report.frames += len(ds)
             for i, scene in enumerate(tqdm(scenes, desc=f"check {split}", unit="scene", disable=not progress)):
@@ -173,9 +151,18 @@ def build_parser() -> errors.ArgumentParser:
     return p
 
 
+def check_args(args) -> None:
+    """Numbers the checks depend on (a NaN resolution would make every pose 'clean')."""
+    if args.resolution is not None:
+        validate.positive(args.resolution, "--resolution")
+    validate.at_least(args.num_rays, 1, "--num-rays")
+    validate.at_least(args.workers, 1, "--workers")
+
+
 @errors.cli
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    check_args(args)
     report = check_dataset(args.root, args.layout, args.split, args.split_file, args.resolution,
                            decode_images=not args.quick, num_rays=args.num_rays, workers=args.workers,
                            progress=sys.stderr.isatty())

@@ -68,7 +68,7 @@ import numpy as np
 import yaml
 from PIL import Image
 
-from cf2loc_jax import floorplan
+from cf2loc_jax import floorplan, validate
 from cf2loc_jax.errors import InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -282,12 +282,42 @@ def list_images(rgb_dir: Path, scene: str) -> tuple[list[Path], list[Problem]]:
     return [keyed[k] for k in sorted(keyed)], problems
 
 
+MIN_IMAGE_SIDE_PX = 8  # a photo smaller than this on a side holds no view to localize (synthetic: >= 8)
+GRAY_MODES = ("1", "L", "LA", "La", "I;16", "I;16L", "I;16B", "I;16N", "I", "F")
+SIXTEEN_BIT_MAX = 65535.0
+
+
+def _pixels(im: Image.Image, gray: bool) -> np.ndarray:
+    """uint8 pixels of a decoded image: ``[H, W]`` if ``gray`` else ``[H, W, 3]`` RGB.
+
+    16-bit (and 32-bit integer) gray is scaled from 0..65535, not clipped (PIL's ``convert``
+    would make every value above 255 white); float images are read as 0..1 when they lie in
+    it; transparency is composited onto white (a transparent map background is free space).
+    """
+    mode = im.mode
+    if mode.startswith("I") or mode == "F":
+        a = np.asarray(im, dtype=np.float64)
+        finite = a[np.isfinite(a)]
+        top = finite.max() if finite.size else 0.0
+        scale = 255.0 / SIXTEEN_BIT_MAX if mode.startswith("I") else (255.0 if top <= 1.0 else 1.0)
+        g = np.rint(np.clip(np.nan_to_num(a) * scale, 0, 255)).astype(np.uint8)
+        return g if gray else np.repeat(g[..., None], 3, axis=-1)
+    if mode in ("RGBA", "LA", "PA", "RGBa", "La") or "transparency" in im.info:
+        rgba = im.convert("RGBA")
+        im = Image.alpha_composite(Image.new("RGBA", rgba.size, (255, 255, 255, 255)), rgba)
+    return np.asarray(im.convert("L" if gray else "RGB"), dtype=np.uint8)
+
+
 def read_rgb(path: str | os.PathLike) -> np.ndarray:
-    """Decode an image file to uint8 RGB ``[H, W, 3]`` (PIL ``convert("RGB")``, as official)."""
+    """Decode a photo to uint8 RGB ``[H, W, 3]`` (PIL ``convert("RGB")``, as official; 16-bit
+    scaled, transparency on white); photos under ``MIN_IMAGE_SIDE_PX`` on a side are refused."""
     try:
         with Image.open(path) as im:
             im.load()
-            return np.asarray(im.convert("RGB"), dtype=np.uint8)
+            if min(im.size) < MIN_IMAGE_SIDE_PX:
+                raise InputError(f"image is {im.size[0]}x{im.size[1]} px; a photo needs at least "
+                                 f"{MIN_IMAGE_SIDE_PX} px on each side", path)
+            return _pixels(im, gray=False)
     except FileNotFoundError:
         raise InputError("file not found", path) from None
     except (OSError, ValueError, Image.DecompressionBombError, SyntaxError) as e:
@@ -295,13 +325,12 @@ def read_rgb(path: str | os.PathLike) -> np.ndarray:
 
 
 def read_map_file(path: str | os.PathLike) -> np.ndarray:
-    """Decode a floorplan: uint8 ``[H, W]`` for single-channel files, ``[H, W, 3]`` RGB else."""
+    """Decode a floorplan: uint8 ``[H, W]`` for single-channel files, ``[H, W, 3]`` RGB else
+    (16-bit scaled, transparency composited onto white)."""
     try:
         with Image.open(path) as im:
             im.load()
-            if im.mode in ("1", "L", "I;16", "I", "F"):
-                return np.asarray(im.convert("L"), dtype=np.uint8)
-            return np.asarray(im.convert("RGB"), dtype=np.uint8)
+            return _pixels(im, gray=im.mode in GRAY_MODES)
     except FileNotFoundError:
         raise InputError("floorplan not found", path) from None
     except (OSError, ValueError, Image.DecompressionBombError, SyntaxError) as e:
@@ -418,6 +447,32 @@ def scan_scene(root: Path, name: str, layout: Layout, resolution: float | None =
     return scene, []
 
 
+WALL_GRAY_BELOW = 128  # official prepare_zind ray cast: a pixel < 128 is a wall
+
+
+def pose_problems(scene: Scene, map_gray: np.ndarray | None, labels: np.ndarray | None,
+                  colour_map: bool) -> list[Problem]:
+    """Poses outside the map, or on a wall pixel (gray < 128; the wall class for colour maps).
+    With ``map_gray`` None only the map size (from the file header) is checked."""
+    w, h = scene.map_wh if map_gray is None else map_gray.shape[::-1]
+    pose_path = str(Path(scene.dir) / scene.layout.pose_file)
+    found = []
+    for (x, y, _), line in zip(scene.poses, scene.pose_lines):
+        if not (0.0 <= x < w and 0.0 <= y < h):
+            found.append(Problem(scene.name, pose_path, f"pose ({x:.1f}, {y:.1f}) px outside the {w}x{h} px map", line))
+            continue
+        if map_gray is None:
+            continue
+        r, c = int(math.floor(y)), int(math.floor(x))
+        if colour_map and labels is not None:
+            on_wall = labels[r, c] == floorplan.LABEL_WALL
+        else:
+            on_wall = map_gray[r, c] < WALL_GRAY_BELOW
+        if on_wall:
+            found.append(Problem(scene.name, pose_path, f"pose ({x:.1f}, {y:.1f}) px lies on a wall pixel", line))
+    return found
+
+
 def scan_split(
     root: str | os.PathLike,
     layout: Layout,
@@ -430,6 +485,8 @@ def scan_split(
     root = Path(root)
     if not root.is_dir():
         raise InputError("dataset root is not a folder", root)
+    if resolution is not None:
+        validate.positive(resolution, "resolution")
     split_path = Path(split_file) if split_file is not None else root / "split.yaml"
     splits = read_splits(split_path)
     if split not in splits:
@@ -475,10 +532,14 @@ class FrameDataset:
 
     ``maps(scene_index, kind)`` decodes a scene's map once per process and keeps the last
     ``map_cache_size`` scenes; the cache is not pickled (grain copies the dataset into its
-    worker processes).
+    worker processes). With ``check_poses``, the first decoding of a scene's map checks its
+    poses against it (:func:`pose_problems`, the rule of ``data.check``): a pose on a wall is
+    an InputError naming the scene, file and line, when the scene is first used -- checking at
+    open time would decode every map of the split before the first step.
     """
 
-    def __init__(self, root: str | os.PathLike, layout: Layout, split: str, scenes: Sequence[Scene], map_cache_size: int = 8):
+    def __init__(self, root: str | os.PathLike, layout: Layout, split: str, scenes: Sequence[Scene],
+                 map_cache_size: int = 8, check_poses: bool = True):
         if not scenes:
             raise InputError(f"split {split!r} has no usable scene", root)
         self.root = str(root)
@@ -488,6 +549,7 @@ class FrameDataset:
         sizes = np.array([len(s) for s in self.scenes], dtype=np.int64)
         self._starts = np.concatenate([[0], np.cumsum(sizes)])
         self.map_cache_size = int(map_cache_size)
+        self.check_poses = check_poses
         self._cache: collections.OrderedDict = collections.OrderedDict()
 
     def __getstate__(self):
@@ -525,6 +587,14 @@ class FrameDataset:
         scene = self.scenes[scene_index]
         if kind == "file":
             value = read_map_file(scene.map_path)
+            if self.check_poses:
+                gray = gray_of(value)
+                labels = floorplan.semantic_labels(value) if value.ndim == 3 else None
+                bad = pose_problems(scene, gray, labels, value.ndim == 3)
+                if bad:
+                    raise InputError(f"scene {scene.name}, frame {scene.pose_lines.index(bad[0].line)}: "
+                                     f"{bad[0].to_error().message} (python -m cf2loc_jax.data.check lists all)",
+                                     bad[0].path)
         elif kind == "gray":
             value = gray_of(self.maps(scene_index, "file"))
         elif kind == "semantic":
@@ -586,6 +656,8 @@ def open_dataset(
 
         bar = lambda names: tqdm(names, desc=f"index {split}", unit="scene")  # noqa: E731
     scenes, missing, problems = scan_split(root, spec, split, split_file, resolution, bar)
+    for scene in scenes:  # poses outside the map: the header gives its size, so this is free
+        problems += pose_problems(scene, None, None, False)
     if problems:
         raise problems[0].to_error()
     if missing:

@@ -31,7 +31,10 @@ instead of rounded vertices, 10-px door/window strokes, unpadded ``scene_<tour>_
 
 Runs are resumable: each scene is written under ``OUT/.partial/`` and renamed into place with a
 ``.complete`` marker only when whole, so an interrupted run leaves nothing that looks complete
-and the next run skips the scenes already done. Bad input (malformed JSON, a tour without scale,
+and the next run skips the scenes already done. ``OUT`` may be an existing dataset: its
+``split.yaml`` is merged with the new scenes (never replaced), a scene folder without the
+marker (not written by this tool) is refused rather than deleted, and only this tool's own
+``.partial`` leftovers are removed. Bad input (malformed JSON, a tour without scale,
 a panorama that is not 2:1 or cannot be read) is one ``error: FILE: problem`` line and exit 2.
 """
 
@@ -53,7 +56,7 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from cf2loc_jax import errors, rays
+from cf2loc_jax import errors, rays, validate
 from cf2loc_jax import floorplan as fplan
 from cf2loc_jax.data import zind
 
@@ -179,9 +182,7 @@ def write_scene(tour: zind.Tour, floor: zind.Floor, out_root: Path, cfg: Prepare
     try:
         result = _write_scene_files(tmp, tour, floor, cfg)
         (tmp / COMPLETE_MARKER).touch()
-        if final.exists():  # a stale folder without the marker (not ours, or an old layout)
-            shutil.rmtree(final)
-        os.replace(tmp, final)
+        os.replace(tmp, final)  # (prepare_tour refused an existing folder without the marker)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -200,6 +201,9 @@ def prepare_tour(tour_dir: str | os.PathLike, out_root: str | os.PathLike, cfg: 
             tqdm.write(f"warning: {tour.path}: {floor.name} has no scale or no panorama; skipped", file=sys.stderr)
     for floor in floors:
         name = scene_name(Path(tour_dir).name, floor.name)
+        if (out_root / name).exists() and not is_complete(out_root / name):
+            raise errors.InputError(f"exists but was not written by prepare_zind (no {COMPLETE_MARKER} marker); "
+                                    "move it away, it is not replaced", out_root / name)
         if is_complete(out_root / name):
             with open(out_root / name / "poses_map.txt", encoding="utf-8") as f:
                 n = sum(1 for line in f if line.strip())
@@ -297,8 +301,10 @@ def prepare(
             continue
         todo.append(t)
     out = Path(out)
+    validate.output_dir(str(out), "--out")
+    existing = read_existing_splits(out)
     out.mkdir(parents=True, exist_ok=True)
-    shutil.rmtree(out / PARTIAL_DIR, ignore_errors=True)  # leftovers of an interrupted run
+    remove_partial_leftovers(out)
     scenes: dict[str, list[str]] = {s: [] for s in SPLITS}
     failed: dict[str, str] = {}
     results: list[SceneResult] = []
@@ -352,8 +358,42 @@ def prepare(
         for msg in failed.values():
             print(f"error: {msg}", file=sys.stderr)
         raise errors.InputError(f"{len(failed)} tours failed (listed above); split.yaml not written")
-    fplan.write_text_atomic(out / "split.yaml", yaml.safe_dump(scenes, sort_keys=False))
+    fplan.write_text_atomic(out / "split.yaml", yaml.safe_dump(merge_splits(existing, scenes, out), sort_keys=False))
     return summary
+
+
+def read_existing_splits(out: Path) -> dict[str, list[str]]:
+    """The ``split.yaml`` already in ``out`` (validated), or ``{}``."""
+    from cf2loc_jax.data.layouts import read_splits
+
+    return read_splits(out / "split.yaml") if (out / "split.yaml").exists() else {}
+
+
+def merge_splits(existing: dict[str, list[str]], new: dict[str, list[str]], out: Path) -> dict[str, list[str]]:
+    """``existing`` with ``new``'s scenes added to their splits (other splits and scenes kept);
+    a scene the two put in different splits is an error, so nothing leaks between them."""
+    split_of = {s: name for name, scenes in existing.items() for s in scenes}
+    merged = {name: list(scenes) for name, scenes in existing.items()}
+    for name, scenes in new.items():
+        for s in scenes:
+            if split_of.get(s, name) != name:
+                raise errors.InputError(f"scene {s} is in split {split_of[s]!r} of the existing split.yaml, "
+                                        f"this run puts it in {name!r}; split.yaml not changed", out / "split.yaml")
+        kept = merged.setdefault(name, [])
+        kept += sorted(s for s in set(scenes) if s not in kept)
+    return merged
+
+
+def remove_partial_leftovers(out: Path) -> None:
+    """Delete what an interrupted run of this tool left in ``OUT/.partial`` (``<scene>.<pid>``
+    folders), nothing else."""
+    partial = out / PARTIAL_DIR
+    if not partial.is_dir():
+        return
+    for entry in partial.iterdir():
+        stem, _, pid = entry.name.rpartition(".")
+        if entry.is_dir() and stem.startswith("scene_") and pid.isdigit():
+            shutil.rmtree(entry, ignore_errors=True)
 
 
 # --------------------------------------------------------------------------- CLI
@@ -403,8 +443,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         parser.error("--image-size must be at least 2 x 2")
     if not 0 <= a.jpeg_quality <= 100:
         parser.error("--jpeg-quality must lie in 0..100")
-    if a.padding_m < 0 or a.wall_thickness_m < 0:
-        parser.error("--padding-m and --wall-thickness-m must be >= 0")
+    if not (a.padding_m >= 0 and a.wall_thickness_m >= 0 and math.isfinite(a.padding_m + a.wall_thickness_m)):
+        parser.error("--padding-m and --wall-thickness-m must be finite and >= 0")
+    validate.finite_all(a.yaws, "--yaws")
     cfg = PrepareConfig(
         fov_deg=a.fov, yaws_deg=tuple(a.yaws), view_hw=tuple(a.image_size), jpeg_quality=a.jpeg_quality,
         resolution=a.resolution, padding_m=a.padding_m, wall_thickness_m=a.wall_thickness_m,

@@ -473,11 +473,41 @@ def render_gray(fp: fplan.Floorplan) -> np.ndarray:
 # --------------------------------------------------------------------------- panoramas
 
 
+JPEG_EOI = b"\xff\xd9"
+JPEG_SOI = b"\xff\xd8"
+TAIL_BYTES = 64  # some writers pad after the end-of-image marker
+
+
+def _truncation(path: str) -> str | None:
+    """Why the image file is cut short, or None. cv2 decodes a truncated JPEG into a gray
+    bottom without an error; a JPEG must end with its end-of-image marker, and other formats
+    are fully decoded once by PIL (which refuses truncated data)."""
+    with open(path, "rb") as f:
+        head = f.read(2)
+        f.seek(0, os.SEEK_END)
+        size = f.tell()
+        f.seek(max(0, size - TAIL_BYTES))
+        tail = f.read()
+    if head == JPEG_SOI:
+        return None if JPEG_EOI in tail else "panorama is truncated (the JPEG has no end-of-image marker)"
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            im.load()
+    except (OSError, ValueError, SyntaxError) as e:
+        return f"panorama is truncated or damaged ({e})"
+    return None
+
+
 def read_panorama(path: str | os.PathLike) -> np.ndarray:
     """BGR uint8 equirectangular panorama; unreadable files and non-2:1 images are bad input."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise InputError("panorama not found", path)
+    truncated = _truncation(path)
+    if truncated:
+        raise InputError(truncated, path)
     img = cv2.imread(path, cv2.IMREAD_COLOR)
     if img is None or img.size == 0:
         raise InputError("cannot decode panorama image", path)

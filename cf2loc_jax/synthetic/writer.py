@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from cf2loc_jax import rays
+from cf2loc_jax import rays, validate
 from cf2loc_jax.errors import InputError
 from cf2loc_jax.floorplan import Floorplan, render_gray, render_semantic
 from cf2loc_jax.synthetic.houses import House, HouseConfig, generate_house, house_from_floorplan
@@ -174,11 +174,22 @@ def _scene_job(args) -> int:
     return len(views)
 
 
+GENERATOR_FILE = "generator.json"
+GENERATOR_FORMAT = "cf2loc-synthetic-dataset"
+
+
+def is_generated_dataset(path: str) -> bool:
+    """Whether ``path`` is a dataset this writer made (its generator.json says so)."""
+    try:
+        with open(os.path.join(path, GENERATOR_FILE), encoding="utf-8") as f:
+            return json.load(f).get("format") == GENERATOR_FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def _check_out(out: str, overwrite: bool) -> None:
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise InputError("exists and is not a folder", out)
-    if os.path.isdir(out) and os.listdir(out) and not overwrite:
-        raise InputError("exists and is not empty (pass --overwrite to replace it)", out)
+    """--overwrite replaces a synthetic dataset, never a folder this writer did not make."""
+    validate.output_dir(out, "--out", must_be_empty=True, overwrite=overwrite, replaceable=is_generated_dataset)
     parent = os.path.dirname(os.path.abspath(out))
     try:
         os.makedirs(parent, exist_ok=True)
@@ -220,10 +231,11 @@ def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, o
             for name in ("train", "val", "test"):
                 f.write(f"{name}:\n" if splits[name] else f"{name}: []\n")
                 f.writelines(f"- {s}\n" for s in splits[name])
-        with open(os.path.join(tmp, "generator.json"), "w") as f:
-            json.dump({"format": "cf2loc-synthetic-dataset", "version": 1, "spec": spec.to_dict()}, f, indent=1)
+        with open(os.path.join(tmp, GENERATOR_FILE), "w") as f:
+            json.dump({"format": GENERATOR_FORMAT, "version": 1, "spec": spec.to_dict()}, f, indent=1)
             f.write("\n")
         if os.path.isdir(out):
+            _check_out(out, overwrite)  # still ours (or empty) after the minutes of generating
             shutil.rmtree(out)
         os.rename(tmp, out)
     except BaseException:
