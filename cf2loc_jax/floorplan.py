@@ -262,6 +262,14 @@ class Floorplan:
                 raise InputError(f"room {i} needs a \"polygon\": [[x, y], ...]", p)
             polys.append(arr)
             labels.append(str(room.get("label", "")))
+        limit_m = MAX_RASTER_PX * float(res)  # the largest raster's extent
+        for kind, arr in (("walls", walls), ("doors", doors), ("windows", windows),
+                          *((f"room {i}", poly) for i, poly in enumerate(polys))):
+            if not np.all(np.isfinite(arr)):
+                raise InputError(f"{kind} has a non-finite coordinate (NaN or infinity)", p)
+            if arr.size and np.abs(arr).max() > limit_m:
+                raise InputError(f"{kind} has a coordinate of {np.abs(arr).max():.3g} m, beyond the largest raster "
+                                 f"({MAX_RASTER_PX} px x {float(res):g} m/px = {limit_m:g} m)", p)
         thickness = d.get("wall_thickness", 0.0)
         if isinstance(thickness, bool) or not isinstance(thickness, (int, float)) or not thickness >= 0:
             raise InputError(f"wall_thickness must be a number >= 0, got {thickness!r}", p)
@@ -313,8 +321,8 @@ class Floorplan:
             raise InputError(
                 f"raster of {self.width_px} x {self.height_px} px is outside 1..{MAX_RASTER_PX} px "
                 f"(resolution {res} m/px)", p)
-        if not (math.isfinite(self.wall_thickness) and self.wall_thickness >= 0):
-            raise InputError(f"wall_thickness must be >= 0, got {self.wall_thickness}", p)
+        if not (math.isfinite(self.wall_thickness) and 0 <= self.wall_thickness <= max(self.width_m, self.height_m)):
+            raise InputError(f"wall_thickness must be >= 0 and within the raster, got {self.wall_thickness}", p)
         if len(self.walls) == 0:
             raise InputError("no walls", p)
         extent = np.array([self.width_m, self.height_m])
