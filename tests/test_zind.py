@@ -369,3 +369,47 @@ def test_layout_depth_columns_reads_the_annotation():
     # Column i looks at heading - c_i in the (true top view) metric frame.
     want = ranges(ROOM_M - np.asarray(pos), np.stack([np.cos(heading - c), np.sin(heading - c)], -1)) * np.cos(c)
     np.testing.assert_allclose(got, want, rtol=1e-9)
+
+
+def test_existing_dataset_keeps_its_split_and_foreign_folders(tmp_path, capsys):
+    """prepare_zind into an existing dataset merges split.yaml and deletes nothing it did not write."""
+    write_tour(tmp_path / "raw", name="0000")
+    out = tmp_path / "out"
+    (out / "scene_03000_s3d").mkdir(parents=True)
+    (out / "scene_03000_s3d" / "notes.txt").write_text("mine")
+    (out / "split.yaml").write_text(yaml.safe_dump({"train": ["scene_03000_s3d"], "test": ["scene_03001_s3d"]}))
+    (out / P.PARTIAL_DIR / "keep_me").mkdir(parents=True)  # not one of ours: left alone
+    P.prepare(tmp_path / "raw", out, None, 1, FAST, progress=False)
+    split = yaml.safe_load((out / "split.yaml").read_text())
+    assert split == {"train": ["scene_03000_s3d", "scene_0000_floor_01"], "test": ["scene_03001_s3d"], "val": []}
+    assert (out / "scene_03000_s3d" / "notes.txt").read_text() == "mine"
+    assert (out / P.PARTIAL_DIR / "keep_me").is_dir()
+    # A scene folder without the .complete marker is not ours: refused, not replaced.
+    write_tour(tmp_path / "raw", name="0001")
+    (out / "scene_0001_floor_01").mkdir()
+    (out / "scene_0001_floor_01" / "user.txt").write_text("do not delete")
+    code, lines = run_main(capsys, "--raw", tmp_path / "raw", "--out", out)
+    assert code == 2 and len(lines) == 1 and "scene_0001_floor_01" in lines[0] and ".complete" in lines[0]
+    assert (out / "scene_0001_floor_01" / "user.txt").read_text() == "do not delete"
+    assert yaml.safe_load((out / "split.yaml").read_text()) == split  # unchanged by the failed run
+    # A scene the existing split.yaml has in another split is refused; split.yaml unchanged.
+    (out / "scene_0001_floor_01" / "user.txt").unlink()
+    (out / "scene_0001_floor_01").rmdir()
+    (out / "split.yaml").write_text(yaml.safe_dump(dict(split, test=["scene_0000_floor_01"], train=["scene_03000_s3d"])))
+    before = (out / "split.yaml").read_text()
+    code, lines = run_main(capsys, "--raw", tmp_path / "raw", "--out", out)
+    assert code == 2 and "scene_0000_floor_01 is in split 'test'" in lines[0]
+    assert (out / "split.yaml").read_text() == before
+
+
+def test_truncated_panorama_and_nan_yaws_are_refused(tmp_path, capsys):
+    tour = write_tour(tmp_path / "raw")
+    pano = tour / "panos" / "floor_01_partial_room_01_pano_1.jpg"
+    pano.write_bytes(pano.read_bytes()[: pano.stat().st_size // 2])
+    code, lines = run_main(capsys, "--raw", tmp_path / "raw", "--out", tmp_path / "out")
+    assert code == 2 and len(lines) == 1 and "pano_1.jpg" in lines[0] and "truncated" in lines[0]
+    assert not (tmp_path / "out" / "split.yaml").exists()
+    for bad in (["--yaws", "nan"], ["--yaws", "0", "inf"], ["--padding-m", "nan"]):
+        code, lines = run_main(capsys, "--raw", tmp_path / "raw", "--out", tmp_path / "out2", *bad)
+        assert code == 2 and len(lines) == 1 and bad[0] in lines[0], (bad, lines)
+    assert not (tmp_path / "out2").exists()

@@ -289,6 +289,7 @@ def prepare(
     ``skip_invalid``, ``split.yaml`` is then not written (it would look complete) and the first
     failure is raised after every other tour is done.
     """
+    validate.output_dir(str(out), "--out")
     tours = find_tours(raw)
     split_of = load_partition(partition) if partition is not None else None
     warn = lambda msg: tqdm.write(f"warning: {msg}", file=sys.stderr)  # noqa: E731
@@ -301,7 +302,6 @@ def prepare(
             continue
         todo.append(t)
     out = Path(out)
-    validate.output_dir(str(out), "--out")
     existing = read_existing_splits(out)
     out.mkdir(parents=True, exist_ok=True)
     remove_partial_leftovers(out)
