@@ -21,8 +21,13 @@ class InputError(Exception):
 
     def __init__(self, message: str, path: str | os.PathLike | None = None):
         self.path = None if path is None else os.fspath(path)
-        self.message = message
-        super().__init__(f"{self.path}: {message}" if self.path else message)
+        self.message = _one_line(message)
+        super().__init__(f"{_one_line(self.path)}: {self.message}" if self.path else self.message)
+
+
+def _one_line(text: str) -> str:
+    """Line breaks inside user-supplied names (a key, a file name) never split the message."""
+    return text.replace("\r", "\\r").replace("\n", "\\n")
 
 
 def cli(fn: F) -> F:
