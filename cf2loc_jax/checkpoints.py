@@ -179,6 +179,24 @@ def step_problem(step_dir: str, items: tuple[str, ...]) -> str | None:
     return None
 
 
+def _drop_closed_loop_noise() -> None:
+    """After orbax fails on a damaged step, tensorstore still completes its other reads and calls
+    back into orbax's closed asyncio loop: Python prints each as an ignored-exception traceback.
+    From the first such failure on, drop exactly those (RuntimeError 'Event loop is closed')."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_cf2loc_filter", False):
+        return
+
+    def hook(unraisable):
+        exc = unraisable.exc_value
+        if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    hook._cf2loc_filter = True
+    sys.unraisablehook = hook
+
+
 def _warn(message: str) -> None:
     print(f"warning: {message}", file=sys.stderr, flush=True)
 
@@ -241,6 +259,7 @@ class RunCheckpoints:
                 try:
                     return (step, restore(step)), damaged
                 except Exception as e:  # orbax/tensorstore on a damaged step without a record
+                    _drop_closed_loop_noise()
                     text = str(e).strip().split(". See full TensorStore details")[0]
                     problem = f"orbax cannot restore it ({text.splitlines()[0][:200] if text else type(e).__name__})"
             damaged.append((where, problem))
