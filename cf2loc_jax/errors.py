@@ -6,7 +6,7 @@ import argparse
 import functools
 import os
 import sys
-from typing import Callable, TypeVar
+from typing import Callable, Sequence, TypeVar
 
 F = TypeVar("F", bound=Callable[..., object])
 
@@ -24,10 +24,30 @@ class InputError(Exception):
         self.message = _one_line(message)
         super().__init__(f"{_one_line(self.path)}: {self.message}" if self.path else self.message)
 
+    def lines(self) -> list[str]:
+        """The problems, one line each (one here; several for :class:`InputErrors`)."""
+        return [str(self)]
+
 
 def _one_line(text: str) -> str:
-    """Line breaks inside user-supplied names (a key, a file name) never split the message."""
+    """Line breaks inside user-supplied names (a key, a file name) never split a message."""
     return text.replace("\r", "\\r").replace("\n", "\\n")
+
+
+class InputErrors(InputError):
+    """Several independent problems found at once (a checker that lists them all); the CLIs
+    print one line each. ``errors`` keeps them; ``message`` is their lines joined."""
+
+    def __init__(self, errors: Sequence[InputError]):
+        if not errors:
+            raise ValueError("InputErrors needs at least one error")
+        self.errors = tuple(errors)
+        super().__init__("")
+        self.message = "\n".join(str(e) for e in self.errors)  # one line per error (each one line)
+        self.args = (self.message,)
+
+    def lines(self) -> list[str]:
+        return [str(e) for e in self.errors]
 
 
 def cli(fn: F) -> F:
@@ -38,7 +58,8 @@ def cli(fn: F) -> F:
         try:
             return fn(*args, **kwargs)
         except InputError as e:
-            print(f"error: {e}", file=sys.stderr)
+            for line in e.lines():
+                print(f"error: {line}", file=sys.stderr)
             sys.exit(EXIT_BAD_INPUT)
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)

@@ -97,6 +97,9 @@ def refiner_source(ds: FrameDataset, scene_index: int, representation: str) -> n
     return src if src.ndim == 2 else src[..., 0]
 
 
+NEGATIVE_NEAR_SIGMA_M = 0.5  # position spread of the near hard negatives
+
+
 def sample_rot90(rng: np.random.Generator, cfg: DataConfig) -> int:
     """The augmentation's ``k``: 0 with probability ``1 - p``, else one of ``rot90_ks``."""
     if cfg.rot90_p <= 0.0 or rng.random() >= cfg.rot90_p:
@@ -134,6 +137,24 @@ def sample_candidate(pose: np.ndarray, wh: tuple[int, int], resolution: float, r
     return cand
 
 
+def sample_negative(pose: np.ndarray, wh: tuple[int, int], resolution: float, rng: np.random.Generator,
+                    cfg: DataConfig) -> np.ndarray:
+    """A hard negative candidate (``data.jitter_negative_p``, ours): half the time near the truth
+    (N(0, 0.5 m)) with the heading off by ``negative_min_deg``..180 deg either way, else a uniform
+    pose anywhere in the map."""
+    cand = np.asarray(pose, dtype=np.float64).copy()
+    if rng.random() < 0.5:
+        cand[:2] += rng.normal(0.0, NEGATIVE_NEAR_SIGMA_M, size=2) / resolution
+        off = math.radians(rng.uniform(cfg.negative_min_deg, 180.0)) * (1.0 if rng.random() < 0.5 else -1.0)
+        cand[2] = geometry.wrap_angle(cand[2] + off)
+    else:
+        cand[:2] = rng.uniform(0.0, 1.0, size=2) * (np.asarray(wh, np.float64) - 1.0)
+        cand[2] = rng.uniform(0.0, 2.0 * math.pi)
+    cand[0] = np.clip(cand[0], 0.0, max(wh[0] - 1.0, 0.0))
+    cand[1] = np.clip(cand[1], 0.0, max(wh[1] - 1.0, 0.0))
+    return cand
+
+
 def refiner_targets(pose: np.ndarray, cand: np.ndarray, resolution: float, cfg: DataConfig) -> dict[str, np.ndarray]:
     """Ground-truth residual in the candidate frame (metres, radians) and the score target
     ``exp(-0.5 (e_xy / sigma_m)^2 - 0.5 (e_theta / sigma_theta)^2)``."""
@@ -144,6 +165,16 @@ def refiner_targets(pose: np.ndarray, cand: np.ndarray, resolution: float, cfg: 
                      - 0.5 * (dtheta / math.radians(cfg.refiner_score_sigma_deg)) ** 2)
     return {"target_dxy_m": dxy.astype(np.float32), "target_dtheta": np.float32(dtheta),
             "score_target": np.float32(score)}
+
+
+def refiner_crop(src: np.ndarray, pose: np.ndarray, resolution: float, cfg: DataConfig) -> np.ndarray:
+    """The refiner's input crop around ``pose`` (the official OpenCV crop, then
+    :func:`local_map_input`): oriented or axis-aligned, area for gray, nearest for labels."""
+    crop_fn = floorplan.crop_oriented if cfg.refiner_oriented_crop else floorplan.crop_axis_aligned
+    onehot = cfg.refiner_representation == "onehot"
+    crop = crop_fn(src, pose, resolution, cfg.refiner_crop_size_m, cfg.refiner_crop_out_size,
+                   nearest=onehot, border_value=floorplan.LABEL_OTHER if onehot else 255)
+    return local_map_input(crop, cfg.refiner_representation)
 
 
 def local_map_input(crop: np.ndarray, representation: str) -> np.ndarray:
@@ -219,11 +250,10 @@ class Stage2Transform(FrameTransform):
     def fields(self, src, pose, scene, frame, rng) -> dict:
         cfg = self.config
         h, w = src.shape[:2]
-        cand = sample_candidate(pose, (w, h), scene.resolution, rng, cfg)
-        crop_fn = floorplan.crop_oriented if cfg.refiner_oriented_crop else floorplan.crop_axis_aligned
-        onehot = cfg.refiner_representation == "onehot"
-        crop = crop_fn(src, cand, scene.resolution, cfg.refiner_crop_size_m, cfg.refiner_crop_out_size,
-                       nearest=onehot, border_value=floorplan.LABEL_OTHER if onehot else 255)
-        return {"local_map": local_map_input(crop, cfg.refiner_representation),
+        negative = self.training and cfg.jitter_negative_p > 0 and rng.random() < cfg.jitter_negative_p
+        sample = sample_negative if negative else sample_candidate
+        cand = sample(pose, (w, h), scene.resolution, rng, cfg)
+        return {"local_map": refiner_crop(src, cand, scene.resolution, cfg),
                 "candidate": cand.astype(np.float32),
+                "residual_weight": np.float32(0.0 if negative else 1.0),
                 **refiner_targets(pose, cand, scene.resolution, cfg)}
