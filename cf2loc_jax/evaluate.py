@@ -324,10 +324,11 @@ def main(argv: list[str] | None = None) -> None:
         p.error(f"unrecognized arguments: {' '.join(bad)}")
     validate.at_least(args.batch_size, 0, "--batch-size")
     validate.at_least(args.max_queries, 0, "--max-queries")
-    for flag, value in (("--steps", args.steps), ("--particles", args.particles)):
+    for flag, value in (("--steps", args.steps), ("--particles", args.particles), ("--candidates", args.candidates)):
         if value is not None:
             validate.at_least(value, 1, flag)
-    validate.output_dir(args.out or os.path.join(args.checkpoint, f"eval_{args.split}"), "--out")
+    if args.out or args.checkpoint:
+        validate.output_dir(args.out or os.path.join(args.checkpoint, f"eval_{args.split}"), "--out")
     extra = [f"--config.dataset.root={args.root}"] if args.root else []
     extra += [f"--config.dataset.layout={args.layout}"] if args.layout else []
     extra += [f"--config.diffusion.sample_steps={args.steps}"] if args.steps else []

@@ -206,14 +206,15 @@ def make_corpus(d: Path, dataset: Path, run: Path) -> list[Case]:
         Case("check --num-rays 0", "check", [str(dataset), "--layout", "s3d", "--num-rays", "0"], "--num-rays"),
         # synthetic
         Case("synthetic --overwrite a user folder", "synthetic",
-             ["--out", str(user_dir), "--scenes", "1", "--views-per-scene", "1", "--overwrite"], "user_folder"),
-        Case("synthetic --out a file", "synthetic", ["--out", str(a_file), "--scenes", "1", "--views-per-scene", "1"],
+             ["--out", str(user_dir), "--scenes", "20", "--views-per-scene", "1", "--overwrite"], "user_folder"),
+        Case("synthetic --out a file", "synthetic", ["--out", str(a_file), "--scenes", "20", "--views-per-scene", "1"],
              "a_file.txt"),
         Case("synthetic --out under a file", "synthetic",
-             ["--out", str(a_file / "x"), "--scenes", "1", "--views-per-scene", "1"], "a_file.txt"),
+             ["--out", str(a_file / "x"), "--scenes", "20", "--views-per-scene", "1"], "a_file.txt"),
         *[Case(f"synthetic {f} {v}", "synthetic", ["--out", str(d / "syn"), "--scenes", "1", "--views-per-scene",
                                                     "1", f, v], f)
           for f, v in (("--fov", "nan"), ("--val-fraction", "nan"), ("--scenes", "-1"))],
+        Case("evaluate --candidates 0", "evaluate", [*c, "--candidates", "0"], "--candidates"),
         # prepare_zind
         Case("prepare_zind raw missing", "prepare_zind", ["--raw", str(d / "nope"), "--out", str(d / "z")], "nope"),
         Case("prepare_zind --out under a file", "prepare_zind", ["--raw", str(d), "--out", str(a_file / "z")],

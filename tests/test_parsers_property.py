@@ -34,7 +34,8 @@ garbage = st.recursive(json_leaves, lambda inner: st.one_of(
 
 VALID_PLAN = {
     "resolution": 0.05,
-    "walls": [[[0.2, 0.2], [3.0, 0.2]], [[3.0, 0.2], [3.0, 2.5]], [[3.0, 2.5], [0.2, 2.5]], [[0.2, 2.5], [0.2, 0.2]]],
+    "walls": [[[0.2, 0.2], [1.0, 0.2]], [[1.8, 0.2], [3.0, 0.2]], [[3.0, 0.2], [3.0, 2.5]], [[3.0, 2.5], [0.2, 2.5]],
+              [[0.2, 2.5], [0.2, 0.2]]],  # a gap for the door
     "doors": [[[1.0, 0.2], [1.8, 0.2]]],
     "windows": [],
     "rooms": [{"polygon": [[0.2, 0.2], [3.0, 0.2], [3.0, 2.5], [0.2, 2.5]], "label": "living"}],
@@ -66,8 +67,8 @@ def _parse_plan_text(text: str, where: str):
         f.write(text)
     try:
         fp = floorplan.Floorplan.from_json(where)
-    except InputError as e:
-        assert "\n" not in str(e) and str(e).startswith(where)
+    except InputError as e:  # one line per problem (a checker may list several)
+        assert all("\n" not in line and line.startswith(where) for line in e.lines())
         return None
     # A plan that was accepted is usable: finite, inside its raster, renders.
     assert all(np.all(np.isfinite(s)) for s in (fp.walls, fp.doors, fp.windows, *fp.rooms))
