@@ -21,12 +21,17 @@ class InputError(Exception):
 
     def __init__(self, message: str, path: str | os.PathLike | None = None):
         self.path = None if path is None else os.fspath(path)
-        self.message = message
-        super().__init__(f"{self.path}: {message}" if self.path else message)
+        self.message = _one_line(message)
+        super().__init__(f"{_one_line(self.path)}: {self.message}" if self.path else self.message)
 
     def lines(self) -> list[str]:
         """The problems, one line each (one here; several for :class:`InputErrors`)."""
         return [str(self)]
+
+
+def _one_line(text: str) -> str:
+    """Line breaks inside user-supplied names (a key, a file name) never split a message."""
+    return text.replace("\r", "\\r").replace("\n", "\\n")
 
 
 class InputErrors(InputError):
@@ -37,7 +42,9 @@ class InputErrors(InputError):
         if not errors:
             raise ValueError("InputErrors needs at least one error")
         self.errors = tuple(errors)
-        super().__init__("\n".join(str(e) for e in self.errors))
+        super().__init__("")
+        self.message = "\n".join(str(e) for e in self.errors)  # one line per error (each one line)
+        self.args = (self.message,)
 
     def lines(self) -> list[str]:
         return [str(e) for e in self.errors]

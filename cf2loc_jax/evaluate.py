@@ -29,7 +29,7 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
-from cf2loc_jax import experiment, metrics, runtime, sharding
+from cf2loc_jax import experiment, metrics, runtime, sharding, validate
 from cf2loc_jax.data.config import DataConfig
 from cf2loc_jax.data.layouts import FrameDataset
 from cf2loc_jax.data.pipeline import stage1_loader, stage2_loader
@@ -325,6 +325,13 @@ def main(argv: list[str] | None = None) -> None:
     bad = [a for a in rest if not a.startswith("--config.")]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)}")
+    validate.at_least(args.batch_size, 0, "--batch-size")
+    validate.at_least(args.max_queries, 0, "--max-queries")
+    for flag, value in (("--steps", args.steps), ("--particles", args.particles), ("--candidates", args.candidates)):
+        if value is not None:
+            validate.at_least(value, 1, flag)
+    if args.out or args.checkpoint:
+        validate.output_dir(args.out or os.path.join(args.checkpoint, f"eval_{args.split}"), "--out")
     extra = [f"--config.dataset.root={args.root}"] if args.root else []
     extra += [f"--config.dataset.layout={args.layout}"] if args.layout else []
     extra += [f"--config.diffusion.sample_steps={args.steps}"] if args.steps else []

@@ -195,8 +195,8 @@ def find_problems(fp: F.Floorplan, cfg: CheckConfig = CheckConfig()) -> list[Fin
     res, t = fp.resolution, fp.wall_thickness
     if not (math.isfinite(res) and res > 0):
         return [Finding("resolution", "plan", f"resolution must be a positive number, got {res}")]
-    if not (math.isfinite(t) and t >= 0):
-        return [Finding("wall-thickness", "plan", f"wall_thickness must be >= 0, got {t}")]
+    if not (math.isfinite(t) and 0 <= t <= max(fp.width_m, fp.height_m)):  # (1e300 would overflow the renderer)
+        return [Finding("wall-thickness", "plan", f"wall_thickness must be >= 0 and within the raster, got {t}")]
     if not (1 <= fp.width_px <= F.MAX_RASTER_PX and 1 <= fp.height_px <= F.MAX_RASTER_PX):
         # Everything else is measured against the raster: a resolution typo would flag it all.
         return [Finding("raster-size", "plan", f"raster of {fp.width_px} x {fp.height_px} px is outside "
