@@ -386,7 +386,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
         old = checkpoints.read_config(workdir)
         if configlib.plain(old.model) != configlib.plain(config.model):
             raise InputError("workdir holds a run with a different model config; use a new --workdir", workdir)
-    checkpoints.write_config(workdir, config)
+    checkpoints.stage_config(workdir, config)  # a failed resume leaves config.json as it was
 
     mesh = sharding.make_mesh(config.train.num_devices or None)
     data_cfg = experiment.data_config(config)
