@@ -53,6 +53,7 @@ from cf2loc_jax.data.pipeline import stage1_loader, stage2_loader
 from cf2loc_jax.errors import ArgumentParser, InputError, cli
 from cf2loc_jax.refiner import DenseRefiner
 from cf2loc_jax.stage1 import Stage1Model
+from cf2loc_jax.validate import output_dir
 
 
 INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
@@ -479,7 +480,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
         if configlib.plain(old.model) != configlib.plain(config.model):
             raise InputError("workdir holds a run with a different model config; use a new --workdir", workdir)
     if primary:
-        checkpoints.write_config(workdir, config)
+        checkpoints.stage_config(workdir, config)  # a failed resume leaves config.json as it was
 
     mesh = sharding.make_mesh(config.train.num_devices or None)
     data_cfg = experiment.data_config(config)
@@ -490,6 +491,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
     train_ds = experiment.open_split(config, config.dataset.train_split, progress and primary)
     val_ds = experiment.open_split(config, config.dataset.val_split, progress and primary)
     val_frames = experiment.validation_frames(config, val_ds)
+    if config.stage == 2:
+        for scene in train_ds.scenes + val_ds.scenes:
+            w, h = scene.map_wh
+            refiner.check_crop_fits(config.model.crop_size_m, w * scene.resolution, h * scene.resolution, scene.dir)
     loader = task.loader(train_ds, data_cfg, training=True, shard=shard)
     steps_per_epoch = loader.steps_per_epoch
     if steps_per_epoch == 0:
@@ -598,6 +603,7 @@ def main(argv: list[str] | None = None) -> None:
     bad = [a for a in rest if not a.startswith("--config.")]
     if bad:
         p.error(f"unrecognized arguments: {' '.join(bad)}")
+    output_dir(args.workdir, "--workdir")
     runtime.configure_cli()
     distributed.initialize(args)  # before the config file runs any JAX code
     config = configlib.load(args.config, rest)
