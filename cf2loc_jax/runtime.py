@@ -70,7 +70,12 @@ def add_xla_flags(flags: tuple[str, ...] = TUNED_XLA_FLAGS) -> None:
 
 
 def configure_cli() -> None:
-    """What every ``python -m cf2loc_jax.*`` tool does before its first JAX computation."""
+    """What every ``python -m cf2loc_jax.*`` tool does before its first JAX computation
+    (including: orbax's absl warnings about checkpoint metadata it writes lazily are not shown;
+    our own one-line warnings and errors are)."""
+    from absl import logging as absl_logging  # orbax logs through absl
+
+    absl_logging.set_verbosity(absl_logging.ERROR)
     add_xla_flags()
     if os.environ.get("CF2LOC_TUNE_ALLOCATOR", "1") != "0":
         tune_allocator()
