@@ -10,7 +10,8 @@ Deviations from configs/s3d.py (each a config field, see README "Deviations"):
   dataset layout carries) stands in for DA-V2's depth pretraining; measured on the synthetic
   test split it roughly doubles coarse 1 m recall at this budget (README);
 - floorplan 64x64 (8x8 map tokens) and ResNet widths (32, 64) instead of 256x256 and (64, 128);
-- per-step cosine LR with warmup (few epochs).
+- per-step cosine LR with warmup (few epochs);
+- model selection by validation 1 m + 30 deg recall on all validation photos (official: 1 m recall).
 
 Everything else (diffusion, 8 training particles, 64 particles x 10 DDIM steps, KDE pick, rot90
 augmentation p=0.5, AdamW, weight decay, clipping) follows the paper.
@@ -47,6 +48,9 @@ def get_config():
     c.train.log_every_steps = 25
     c.train.eval_every_steps = 500
     c.train.val_batch_size = 16
-    c.train.val_max_queries = 96
+    c.train.val_max_queries = 0  # all validation photos (128 at the quickstart size)
+    # Ours: select by 1 m + 30 deg instead of the official 1 m recall. On ~100 validation photos the
+    # 1 m recall picked a step-500 model whose heading was mostly wrong (README).
+    c.train.best_metric = "recall_le_1m_30deg"
     c.eval.batch_size = 16
     return c
