@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import sys
 from typing import Any, Callable
@@ -180,10 +181,22 @@ def step_problem(step_dir: str, items: tuple[str, ...]) -> str | None:
     return None
 
 
+class _AbandonedReadNoise(logging.Filter):
+    """asyncio's 'Task exception was never retrieved' for the reads orbax abandoned."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("Task exception was never retrieved")
+
+
 def _drop_closed_loop_noise() -> None:
-    """After orbax fails on a damaged step, tensorstore still completes its other reads and calls
-    back into orbax's closed asyncio loop: Python prints each as an ignored-exception traceback.
-    From the first such failure on, drop exactly those (RuntimeError 'Event loop is closed')."""
+    """When orbax fails on a damaged step, tensorstore still completes its other reads: they call
+    back into orbax's closed asyncio loop (printed as ignored-exception tracebacks) or fail in
+    tasks nobody awaits (logged by asyncio), starting while orbax is still failing. Installed
+    before a restore, this drops exactly those two kinds; everything else prints as before. (What
+    comes later, at interpreter shutdown, :func:`cf2loc_jax.errors.cli` silences.)"""
+    asyncio_log = logging.getLogger("asyncio")
+    if not any(isinstance(f, _AbandonedReadNoise) for f in asyncio_log.filters):
+        asyncio_log.addFilter(_AbandonedReadNoise())
     previous = sys.unraisablehook
     if getattr(previous, "_cf2loc_filter", False):
         return
@@ -269,10 +282,10 @@ class RunCheckpoints:
             where = self._step_dir(manager, step)
             problem = step_problem(where, items)
             if problem is None:
+                _drop_closed_loop_noise()  # before: the noise starts while orbax is still failing
                 try:
                     return (step, restore(step)), damaged
                 except Exception as e:  # orbax/tensorstore on a damaged step without a record
-                    _drop_closed_loop_noise()
                     text = str(e).strip().split(". See full TensorStore details")[0]
                     problem = f"orbax cannot restore it ({text.splitlines()[0][:200] if text else type(e).__name__})"
             damaged.append((where, problem))

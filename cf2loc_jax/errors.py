@@ -60,12 +60,28 @@ def cli(fn: F) -> F:
         except InputError as e:
             for line in e.lines():
                 print(f"error: {line}", file=sys.stderr)
+            if fn.__module__ == "__main__":  # the program's own entry point (``python -m ...``)
+                _silence_stderr_for_shutdown()
             sys.exit(EXIT_BAD_INPUT)
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             sys.exit(130)
 
     return wrapper  # type: ignore[return-value]
+
+
+def _silence_stderr_for_shutdown() -> None:
+    """Nothing after the error line: a failed orbax restore leaves tensorstore reads that finish
+    during interpreter shutdown, where each prints a traceback no hook reliably covers. The line
+    is flushed, then stderr points at the null device; the exit itself (atexit handlers, pending
+    checkpoint saves) runs as usual. Only for a ``main`` run as the program, never for a caller
+    (a test) that imported it."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stderr.fileno())
+    except (OSError, ValueError, AttributeError):  # no file descriptor behind stderr
+        pass
 
 
 class ArgumentParser(argparse.ArgumentParser):
