@@ -10,8 +10,12 @@ mean/median errors, best-of-N oracle recalls and the chance level (a uniformly r
 the free space: the rooms of each scene's floorplan JSON, else a flood fill of its raster;
 ``metrics.chance_level``). Writes ``predictions.jsonl`` (one line per query:
 scene, frame, predicted and true pose in pixels and metres, errors, the stage-1 modes, the
-refined candidates with their scores, per-stage latency), ``summary.json`` and ``results.md``
-to ``--out``.
+refined candidates with their scores, per-stage latency), ``summary.json``, ``results.md`` and
+the figures linked from it (:mod:`cf2loc_jax.figures`) to ``--out``: ``error_cdf.png``, the
+cumulative position and heading errors of each stage, with the curves of other evaluations
+(``--compare DIR ...``, e.g. the ray-matching baseline's folder) on the same figure; with
+``--steps-sweep 1,2,5,10,20``, recall and latency at each number of DDIM steps (the paper's
+Fig. 4) as a table and ``steps_sweep.png``.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
-from cf2loc_jax import experiment, metrics, runtime, sharding, validate
+from cf2loc_jax import experiment, figures, metrics, runtime, sharding, validate
 from cf2loc_jax.data.config import DataConfig
 from cf2loc_jax.data.layouts import FrameDataset
 from cf2loc_jax.data.pipeline import stage1_loader, stage2_loader
@@ -274,9 +278,11 @@ def write_outputs(out_dir: str, dataset: FrameDataset, p: Predictions, summary: 
 
 
 def evaluate(run_dir: str, split: str, out_dir: str | None = None, overrides: tuple[str, ...] = (),
-             batch_size: int = 0, max_queries: int = 0, progress: bool = True, coarse: bool = False) -> dict:
+             batch_size: int = 0, max_queries: int = 0, progress: bool = True, coarse: bool = False,
+             steps_sweep: tuple[int, ...] = ()) -> dict:
     """Evaluate the best checkpoint of ``run_dir`` (both stages for a refiner run, unless
-    ``coarse``) on ``split``; returns the summary."""
+    ``coarse``) on ``split``; returns the summary. ``steps_sweep`` re-runs the evaluation at
+    each of these DDIM step counts (``summary["steps_sweep"]``, :func:`figures.steps_sweep`)."""
     run = load_run(run_dir, overrides, coarse_only=coarse)
     config = run.config
     mesh = sharding.make_mesh(config.train.num_devices or None)
@@ -290,6 +296,11 @@ def evaluate(run_dir: str, split: str, out_dir: str | None = None, overrides: tu
                    candidates=config.modes.k)
     if run.two_stage:
         summary["refiner_step"] = run.refiner_meta["step"]
+    if steps_sweep:
+        bound = functools.partial(run_stage1, run.stage1, run.stage1_vars, dataset=dataset, mesh=mesh,
+                                  seed=config.eval.seed, stage2=stage2)
+        summary["steps_sweep"] = figures.steps_sweep(bound, config, steps_sweep, batch_size or config.eval.batch_size,
+                                                     max_queries or config.eval.max_queries, progress)
     out_dir = out_dir or os.path.join(run_dir, f"eval_{split}")
     steps = f"step {run.stage1_meta['step']}" + (f" + refiner step {run.refiner_meta['step']}" if run.two_stage else "")
     write_outputs(out_dir, dataset, preds, summary, f"{config.dataset.layout} {split} split, {steps}")
@@ -320,6 +331,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--coarse", action="store_true", help="stage 1 only, even for a refiner run")
     p.add_argument("--no-progress", action="store_true")
     raymatch.add_arguments(p)
+    figures.add_arguments(p)
     args, rest = p.parse_known_args(argv)
     runtime.configure_cli()
     bad = [a for a in rest if not a.startswith("--config.")]
@@ -332,6 +344,11 @@ def main(argv: list[str] | None = None) -> None:
             validate.at_least(value, 1, flag)
     if args.out or args.checkpoint:
         validate.output_dir(args.out or os.path.join(args.checkpoint, f"eval_{args.split}"), "--out")
+    if args.steps_sweep and args.method != "cf2loc":
+        p.error("--steps-sweep re-runs CF2Loc's DDIM sampler; it applies to --method cf2loc only")
+    suffix = "" if args.method == "cf2loc" else f"_{args.method}"
+    out_dir = args.out or (os.path.join(args.checkpoint, f"eval_{args.split}{suffix}") if args.checkpoint else None)
+    figures.check_compare(args.compare, out_dir)
     extra = [f"--config.dataset.root={args.root}"] if args.root else []
     extra += [f"--config.dataset.layout={args.layout}"] if args.layout else []
     extra += [f"--config.diffusion.sample_steps={args.steps}"] if args.steps else []
@@ -340,12 +357,14 @@ def main(argv: list[str] | None = None) -> None:
     extra += [f"--config.modes.k={args.candidates}"] if args.candidates else []
     if args.method != "cf2loc":
         print(raymatch.evaluate_cli(args, tuple(extra + rest), p.error)[1])
+        print(figures.write_figures(out_dir, args.compare))
         return
     if not args.checkpoint:
         p.error("--checkpoint is required")
-    summary = evaluate(args.checkpoint, args.split, args.out, tuple(extra + rest), args.batch_size,
-                       args.max_queries, not args.no_progress, args.coarse)
+    summary = evaluate(args.checkpoint, args.split, out_dir, tuple(extra + rest), args.batch_size,
+                       args.max_queries, not args.no_progress, args.coarse, args.steps_sweep or ())
     print(results_markdown(summary, f"{args.split} split"))
+    print(figures.write_figures(out_dir, args.compare, summary.get("steps_sweep")))
 
 
 if __name__ == "__main__":
