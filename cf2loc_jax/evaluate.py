@@ -11,7 +11,9 @@ the free space: the rooms of each scene's floorplan JSON, else a flood fill of i
 ``metrics.chance_level``). Writes ``predictions.jsonl`` (one line per query:
 scene, frame, predicted and true pose in pixels and metres, errors, the stage-1 modes, the
 refined candidates with their scores, per-stage latency), ``summary.json`` and ``results.md``
-to ``--out``.
+to ``--out``. With ``--multihost`` (flags as ``train``'s) each process localizes its share of the
+queries and the results are merged (:func:`cf2loc_jax.distributed.split_queries`); process 0
+writes them, in the dataset's order.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
-from cf2loc_jax import experiment, metrics, runtime, sharding, validate
+from cf2loc_jax import distributed, experiment, metrics, runtime, sharding, validate
 from cf2loc_jax.data.config import DataConfig
 from cf2loc_jax.data.layouts import FrameDataset
 from cf2loc_jax.data.pipeline import stage1_loader, stage2_loader
@@ -40,6 +42,7 @@ from cf2loc_jax.refiner import DenseRefiner
 from cf2loc_jax.stage1 import Stage1Model
 
 
+@jax.tree_util.register_dataclass  # a pytree: processes merge their shares leaf by leaf
 @dataclasses.dataclass
 class Predictions:
     """Results of a split, in dataset order; the refined fields only for a two-stage run."""
@@ -98,6 +101,13 @@ def _crops(dataset: FrameDataset, frame_ids: np.ndarray, candidates: np.ndarray,
         src = refiner_source(dataset, s, cfg.refiner_representation)
         out.append(np.stack([refiner_crop(src, c, dataset.scenes[s].resolution, cfg) for c in cands]))
     return np.stack(out)
+
+
+def query_ids(dataset: FrameDataset, frames: np.ndarray | None = None, max_queries: int = 0) -> np.ndarray:
+    """The frame ids a split's evaluation localizes, in order: ``frames`` (default all), at most
+    the first ``max_queries``."""
+    ids = np.arange(len(dataset)) if frames is None else np.asarray(frames, np.int64)
+    return ids[:max_queries] if max_queries else ids
 
 
 def _query_count(dataset: FrameDataset, frames: np.ndarray | None, max_queries: int) -> int:
@@ -282,8 +292,11 @@ def evaluate(run_dir: str, split: str, out_dir: str | None = None, overrides: tu
     mesh = sharding.make_mesh(config.train.num_devices or None)
     dataset = experiment.open_split(config, split, progress)
     stage2 = RefinerStage(run.refiner, run.refiner_vars, experiment.data_config(run.refiner_config)) if run.two_stage else None
-    preds = run_stage1(run.stage1, run.stage1_vars, config, dataset, mesh, batch_size or config.eval.batch_size,
-                       config.eval.seed, max_queries or config.eval.max_queries, progress, stage2=stage2)
+    preds = distributed.split_queries(
+        lambda share, local, size: run_stage1(run.stage1, run.stage1_vars, config, dataset, local, size,
+                                              config.eval.seed, progress=progress and distributed.is_primary(),
+                                              frames=share, stage2=stage2),
+        query_ids(dataset, None, max_queries or config.eval.max_queries), mesh, batch_size or config.eval.batch_size)
     summary = summarize(dataset, preds, config.eval.seed)
     summary.update(split=split, checkpoint_step=run.stage1_meta["step"], sample_steps=config.diffusion.sample_steps,
                    particles=config.diffusion.sample_particles, mode_method=config.modes.method,
@@ -292,7 +305,8 @@ def evaluate(run_dir: str, split: str, out_dir: str | None = None, overrides: tu
         summary["refiner_step"] = run.refiner_meta["step"]
     out_dir = out_dir or os.path.join(run_dir, f"eval_{split}")
     steps = f"step {run.stage1_meta['step']}" + (f" + refiner step {run.refiner_meta['step']}" if run.two_stage else "")
-    write_outputs(out_dir, dataset, preds, summary, f"{config.dataset.layout} {split} split, {steps}")
+    if distributed.is_primary():
+        write_outputs(out_dir, dataset, preds, summary, f"{config.dataset.layout} {split} split, {steps}")
     return summary
 
 
@@ -320,6 +334,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--coarse", action="store_true", help="stage 1 only, even for a refiner run")
     p.add_argument("--no-progress", action="store_true")
     raymatch.add_arguments(p)
+    distributed.add_arguments(p)
     args, rest = p.parse_known_args(argv)
     runtime.configure_cli()
     bad = [a for a in rest if not a.startswith("--config.")]
@@ -339,13 +354,17 @@ def main(argv: list[str] | None = None) -> None:
     extra += [f"--config.modes.method={args.modes}"] if args.modes else []
     extra += [f"--config.modes.k={args.candidates}"] if args.candidates else []
     if args.method != "cf2loc":
+        if distributed.requested(args):
+            p.error(f"--method {args.method} runs in one process (no --multihost)")
         print(raymatch.evaluate_cli(args, tuple(extra + rest), p.error)[1])
         return
     if not args.checkpoint:
         p.error("--checkpoint is required")
+    distributed.initialize(args)
     summary = evaluate(args.checkpoint, args.split, args.out, tuple(extra + rest), args.batch_size,
                        args.max_queries, not args.no_progress, args.coarse)
-    print(results_markdown(summary, f"{args.split} split"))
+    if distributed.is_primary():
+        print(results_markdown(summary, f"{args.split} split"))
 
 
 if __name__ == "__main__":

@@ -22,7 +22,8 @@ update (parameters, optimizer and batch statistics keep their values), so no che
 holds one; ``train.nonfinite = "skip"`` counts it and goes on, ``"stop"`` ends the run with one
 line (exit 2); either way ``metrics.jsonl`` gets a ``"split": "nonfinite"`` record.
 Multi-host (``--multihost``, :mod:`cf2loc_jax.distributed`): the mesh spans all processes, each
-reads its rows of every global batch, only process 0 writes config and metrics.
+reads its rows of every global batch, only process 0 writes config and metrics; validation
+splits the queries over the processes and merges the results.
 """
 
 from __future__ import annotations
@@ -283,9 +284,13 @@ def jit_train_step(model, tx, config, lr_fn, mesh, state: TrainState):
 
 
 def validate(model, variables, config, dataset, mesh, max_queries: int = 0, frames=None) -> dict:
-    """Stage-1 recall (both conventions), errors and oracle recalls on a validation split."""
-    preds = evaluate.run_stage1(model, variables, config, dataset, mesh, config.train.val_batch_size,
-                                config.eval.seed, max_queries, progress=False, frames=frames)
+    """Stage-1 recall (both conventions), errors and oracle recalls on a validation split (each
+    process localizes its share of the queries, :func:`distributed.split_queries`)."""
+    variables = distributed.local_copy(variables)
+    preds = distributed.split_queries(
+        lambda share, local, size: evaluate.run_stage1(model, variables, config, dataset, local, size,
+                                                       config.eval.seed, progress=False, frames=share),
+        evaluate.query_ids(dataset, frames, max_queries), mesh, config.train.val_batch_size)
     xy, th = metrics.pose_errors(preds.pose, preds.true, preds.resolution)
     return {**metrics.summary(xy, th), **metrics.oracle_recalls(preds.particles, preds.true, preds.resolution)}
 
@@ -293,9 +298,12 @@ def validate(model, variables, config, dataset, mesh, max_queries: int = 0, fram
 def validate_refiner(model: DenseRefiner, variables, stage1: Stage1Model, stage1_vars, config, dataset, mesh,
                      max_queries: int = 0, frames=None) -> dict:
     """Refined recall from the validation split's fixed jittered candidates (official model
-    selection: val refined 0.5 m recall), beside the candidates' own recall."""
-    preds = evaluate.run_refiner_on_jitter(model, variables, stage1, stage1_vars, config, dataset, mesh,
-                                           config.train.val_batch_size, max_queries, frames)
+    selection: val refined 0.5 m recall), beside the candidates' own recall (split as :func:`validate`)."""
+    variables, stage1_vars = distributed.local_copy((variables, stage1_vars))
+    preds = distributed.split_queries(
+        lambda share, local, size: evaluate.run_refiner_on_jitter(model, variables, stage1, stage1_vars, config,
+                                                                  dataset, local, size, frames=share),
+        evaluate.query_ids(dataset, frames, max_queries), mesh, config.train.val_batch_size)
     out = {}
     for name, (pose, true, res) in preds.items():  # "refined", "candidate"
         summary = metrics.summary(*metrics.pose_errors(pose, true, res))

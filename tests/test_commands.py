@@ -88,6 +88,8 @@ def test_bad_input_is_one_line_and_exit_2(trained_run, tiny_dataset, tmp_path, c
                          "--config.model.feature_dim=64"], "fixed by the checkpoint"),
         (evaluate.main, ["--checkpoint", str(run), "--split", "nope"], "nope"),
         (evaluate.main, ["--checkpoint", str(run), "--config.modes.methd=x"], "did you mean config.modes.method"),
+        (evaluate.main, ["--checkpoint", str(run), "--coordinator", "localhost:1234"], "go together"),
+        (evaluate.main, ["--method", "raymatch_oracle", "--root", str(tiny_dataset), "--multihost"], "one process"),
         (train.main, ["--config", str(tmp_path / "none.py"), "--workdir", str(tmp_path / "w")], "not found"),
         (train.main, ["--config", "configs/synthetic.py", "--workdir", str(tmp_path / "w"), "--lr=3"], "unrecognized"),
     ]

@@ -203,6 +203,18 @@ def test_stage2_evaluation_candidates_are_fixed_by_the_eval_seed(val):
     assert not np.allclose(a, c)
 
 
+def test_stage2_evaluation_candidate_of_a_frame_is_the_same_in_any_subset(train):
+    """Keyed by frame id, not stream position: a process's share of a split (or a validation
+    subset) sees the candidates the whole split sees, and its rows only depend on the frame."""
+    (whole,) = take(stage2_loader(train, DataConfig(**{**SMALL, "batch_size": len(train)}), training=False), 1)
+    frames = np.array([9, 2, 5])
+    (part,) = take(stage2_loader(train, DataConfig(**{**SMALL, "batch_size": 3}), training=False, frames=frames), 1)
+    np.testing.assert_array_equal(part["frame_id"], frames)
+    for key in ("candidate", "local_map", "target_dxy_m", "score_target"):
+        np.testing.assert_array_equal(part[key], whole[key][frames], err_msg=key)
+    assert len(np.unique(whole["candidate"][:, 0])) == len(train)  # each frame its own draw
+
+
 # --------------------------------------------------------------------------- order and state
 
 

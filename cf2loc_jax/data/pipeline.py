@@ -9,7 +9,9 @@ and ``b``:
   keyed by the seed and the stream position) and ``batch`` (full batches; a batch may span an
   epoch boundary);
 * evaluation: ``range(N)`` in order, one pass, no augmentation; stage-2 candidates are drawn
-  with ``refiner_eval_seed`` so every evaluation sees the same ones.
+  with ``refiner_eval_seed`` so every evaluation sees the same ones, from a generator keyed by
+  the frame id (not the stream position: a frame gets the same candidate in any subset or
+  process's share of a split; for the whole split the two agree).
 
 In a multi-process run each process reads only its rows of every global batch
 (``shard=(i, n)``: rows ``[i * B/n, (i + 1) * B/n)`` of batch ``b``, the same stream positions
@@ -25,7 +27,8 @@ they import JAX (grain does) but never run it.
 from __future__ import annotations
 
 import math
-from typing import Any, Iterator
+import dataclasses
+from typing import Any, Callable, Iterator
 
 import chex
 import grain
@@ -62,6 +65,18 @@ def batch_spec(cfg: DataConfig, stage: int, num_rays: int) -> dict[str, tuple[tu
     return {**common, "local_map": ((s, s, c), np.float32), "candidate": ((3,), np.float32),
             "target_dxy_m": ((2,), np.float32), "target_dtheta": ((), np.float32), "score_target": ((), np.float32),
             "residual_weight": ((), np.float32)}
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameKeyedRandomMap:
+    """``transform(frame_id, rng)`` with the generator grain's ``random_map`` gives stream
+    position ``frame_id`` (the same draws for the whole split, independent of position otherwise)."""
+
+    transform: Callable[[Any, np.random.Generator], dict]
+    seed: int
+
+    def __call__(self, frame_id) -> dict:
+        return self.transform(frame_id, grain.experimental.RngPool(self.seed).acquire_rng(int(frame_id)))
 
 
 class BatchLoader:
@@ -106,11 +121,9 @@ class BatchLoader:
         transform = transform_cls(self.dataset, cfg, self.training)
         ds = grain.MapDataset.source(self.frames)
         if self.training:
-            ds = ds.shuffle(seed=cfg.seed).repeat()
-            seed = cfg.seed
+            ds = ds.shuffle(seed=cfg.seed).repeat().random_map(transform, seed=cfg.seed)
         else:
-            seed = cfg.refiner_eval_seed if self.stage == 2 else cfg.seed
-        ds = ds.random_map(transform, seed=seed)
+            ds = ds.map(FrameKeyedRandomMap(transform, cfg.refiner_eval_seed if self.stage == 2 else cfg.seed))
         index, count = self.shard
         if count == 1:
             return ds.batch(cfg.batch_size, drop_remainder=self.training or cfg.drop_remainder_eval)
