@@ -111,8 +111,7 @@ def query_ids(dataset: FrameDataset, frames: np.ndarray | None = None, max_queri
 
 
 def _query_count(dataset: FrameDataset, frames: np.ndarray | None, max_queries: int) -> int:
-    n = len(dataset) if frames is None else len(frames)
-    return n if not max_queries else min(max_queries, n)
+    return len(query_ids(dataset, frames, max_queries))
 
 
 def _padded_batches(loader, batch_size: int, total: int) -> Iterator[tuple[dict, dict, int]]:

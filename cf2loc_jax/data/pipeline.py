@@ -26,8 +26,8 @@ they import JAX (grain does) but never run it.
 
 from __future__ import annotations
 
-import math
 import dataclasses
+import math
 from typing import Any, Callable, Iterator
 
 import chex
