@@ -15,7 +15,9 @@ the figures linked from it (:mod:`cf2loc_jax.figures`) to ``--out``: ``error_cdf
 cumulative position and heading errors of each stage, with the curves of other evaluations
 (``--compare DIR ...``, e.g. the ray-matching baseline's folder) on the same figure; with
 ``--steps-sweep 1,2,5,10,20``, recall and latency at each number of DDIM steps (the paper's
-Fig. 4) as a table and ``steps_sweep.png``.
+Fig. 4) as a table and ``steps_sweep.png``. With ``--multihost`` (flags as ``train``'s) each process localizes its
+share of the queries and the results are merged (:func:`cf2loc_jax.distributed.split_queries`);
+process 0 writes them, in the dataset's order.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
-from cf2loc_jax import experiment, figures, metrics, runtime, sharding, validate
+from cf2loc_jax import distributed, experiment, figures, metrics, runtime, sharding, validate
 from cf2loc_jax.data.config import DataConfig
 from cf2loc_jax.data.layouts import FrameDataset
 from cf2loc_jax.data.pipeline import stage1_loader, stage2_loader
@@ -44,6 +46,7 @@ from cf2loc_jax.refiner import DenseRefiner
 from cf2loc_jax.stage1 import Stage1Model
 
 
+@jax.tree_util.register_dataclass  # a pytree: processes merge their shares leaf by leaf
 @dataclasses.dataclass
 class Predictions:
     """Results of a split, in dataset order; the refined fields only for a two-stage run."""
@@ -104,9 +107,15 @@ def _crops(dataset: FrameDataset, frame_ids: np.ndarray, candidates: np.ndarray,
     return np.stack(out)
 
 
+def query_ids(dataset: FrameDataset, frames: np.ndarray | None = None, max_queries: int = 0) -> np.ndarray:
+    """The frame ids a split's evaluation localizes, in order: ``frames`` (default all), at most
+    the first ``max_queries``."""
+    ids = np.arange(len(dataset)) if frames is None else np.asarray(frames, np.int64)
+    return ids[:max_queries] if max_queries else ids
+
+
 def _query_count(dataset: FrameDataset, frames: np.ndarray | None, max_queries: int) -> int:
-    n = len(dataset) if frames is None else len(frames)
-    return n if not max_queries else min(max_queries, n)
+    return len(query_ids(dataset, frames, max_queries))
 
 
 def _padded_batches(loader, batch_size: int, total: int) -> Iterator[tuple[dict, dict, int]]:
@@ -288,8 +297,11 @@ def evaluate(run_dir: str, split: str, out_dir: str | None = None, overrides: tu
     mesh = sharding.make_mesh(config.train.num_devices or None)
     dataset = experiment.open_split(config, split, progress)
     stage2 = RefinerStage(run.refiner, run.refiner_vars, experiment.data_config(run.refiner_config)) if run.two_stage else None
-    preds = run_stage1(run.stage1, run.stage1_vars, config, dataset, mesh, batch_size or config.eval.batch_size,
-                       config.eval.seed, max_queries or config.eval.max_queries, progress, stage2=stage2)
+    preds = distributed.split_queries(
+        lambda share, local, size: run_stage1(run.stage1, run.stage1_vars, config, dataset, local, size,
+                                              config.eval.seed, progress=progress and distributed.is_primary(),
+                                              frames=share, stage2=stage2),
+        query_ids(dataset, None, max_queries or config.eval.max_queries), mesh, batch_size or config.eval.batch_size)
     summary = summarize(dataset, preds, config.eval.seed)
     summary.update(split=split, checkpoint_step=run.stage1_meta["step"], sample_steps=config.diffusion.sample_steps,
                    particles=config.diffusion.sample_particles, mode_method=config.modes.method,
@@ -303,7 +315,8 @@ def evaluate(run_dir: str, split: str, out_dir: str | None = None, overrides: tu
                                                      max_queries or config.eval.max_queries, progress)
     out_dir = out_dir or os.path.join(run_dir, f"eval_{split}")
     steps = f"step {run.stage1_meta['step']}" + (f" + refiner step {run.refiner_meta['step']}" if run.two_stage else "")
-    write_outputs(out_dir, dataset, preds, summary, f"{config.dataset.layout} {split} split, {steps}")
+    if distributed.is_primary():
+        write_outputs(out_dir, dataset, preds, summary, f"{config.dataset.layout} {split} split, {steps}")
     return summary
 
 
@@ -332,6 +345,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-progress", action="store_true")
     raymatch.add_arguments(p)
     figures.add_arguments(p)
+    distributed.add_arguments(p)
     args, rest = p.parse_known_args(argv)
     runtime.configure_cli()
     bad = [a for a in rest if not a.startswith("--config.")]
@@ -356,15 +370,21 @@ def main(argv: list[str] | None = None) -> None:
     extra += [f"--config.modes.method={args.modes}"] if args.modes else []
     extra += [f"--config.modes.k={args.candidates}"] if args.candidates else []
     if args.method != "cf2loc":
+        if distributed.requested(args):
+            p.error(f"--method {args.method} runs in one process (no --multihost)")
         print(raymatch.evaluate_cli(args, tuple(extra + rest), p.error)[1])
         print(figures.write_figures(out_dir, args.compare))
         return
     if not args.checkpoint:
         p.error("--checkpoint is required")
+    if args.steps_sweep and distributed.requested(args):
+        p.error("--steps-sweep runs in one process (no --multihost)")
+    distributed.initialize(args)
     summary = evaluate(args.checkpoint, args.split, out_dir, tuple(extra + rest), args.batch_size,
                        args.max_queries, not args.no_progress, args.coarse, args.steps_sweep or ())
-    print(results_markdown(summary, f"{args.split} split"))
-    print(figures.write_figures(out_dir, args.compare, summary.get("steps_sweep")))
+    if distributed.is_primary():
+        print(results_markdown(summary, f"{args.split} split"))
+        print(figures.write_figures(out_dir, args.compare, summary.get("steps_sweep")))
 
 
 if __name__ == "__main__":
