@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import tempfile
 from typing import Any, Callable, Iterable, Sequence
 
 import ml_collections
@@ -62,13 +63,22 @@ def _nearest_existing(path: str) -> str:
     return p
 
 
+def _probe_writable(folder: str, flag: str, path: str) -> None:
+    """Create (and delete) a file in ``folder``: permission bits say nothing for root, read-only
+    mounts or pseudo file systems (``/proc``, ``/sys``), so only a real write tells."""
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as e:
+        raise InputError(f"{flag}: cannot write in {folder} ({e.strerror or e})", path) from None
+
+
 def _check_parent(path: str, flag: str) -> None:
-    """Every existing ancestor of ``path`` is a folder we may write in."""
+    """The nearest existing ancestor of ``path`` is a folder we can write in."""
     anchor = _nearest_existing(os.path.dirname(os.path.abspath(path)) or ".")
     if not os.path.isdir(anchor):
         raise InputError(f"{flag}: {anchor} is a file, so nothing can be created under it", path)
-    if not os.access(anchor, os.W_OK | os.X_OK):
-        raise InputError(f"{flag}: no permission to write in {anchor}", path)
+    _probe_writable(anchor, flag, path)
 
 
 def output_file(path: str, flag: str, inputs: Sequence[str] = ()) -> str:
@@ -94,8 +104,7 @@ def output_dir(path: str, flag: str, must_be_empty: bool = False,
     if os.path.exists(path) and not os.path.isdir(path):
         raise InputError(f"{flag} exists and is a file, not a folder", path)
     if os.path.isdir(path):
-        if not os.access(path, os.W_OK | os.X_OK):
-            raise InputError(f"{flag}: no permission to write in it", path)
+        _probe_writable(path, flag, path)
         if must_be_empty and os.listdir(path):
             if not overwrite:
                 raise InputError(f"exists and is not empty (pass --overwrite to replace it; {flag})", path)

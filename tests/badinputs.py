@@ -22,6 +22,9 @@ from PIL import Image
 
 from tests import torchsave
 
+# Folders nobody can create files in, root included (permission bits do not stop root; these do).
+UNWRITABLE = tuple(p for p in ("/proc", "/sys") if os.path.isdir(p))
+
 
 @dataclasses.dataclass(frozen=True)
 class Case:
@@ -168,6 +171,7 @@ def make_corpus(d: Path, dataset: Path, run: Path) -> list[Case]:
         Case("localize --out is the floorplan", *loc(photo, fmap, "--out", str(fmap)), "--out"),
         Case("localize --out is a folder", *loc(photo, fmap, "--out", str(user_dir)), "user_folder"),
         Case("localize --out under a file", *loc(photo, fmap, "--out", str(a_file / "x.png")), "a_file.txt"),
+        *[Case(f"localize --out unwritable {u}", *loc(photo, fmap, "--out", f"{u}/x.png"), u) for u in UNWRITABLE],
         Case("localize sample_particles=0", *loc(photo, fmap, "--config.diffusion.sample_particles=0"),
              "sample_particles"),
         Case("localize empty run", "localize", [str(photo), str(fmap), "--checkpoint", str(empty_run),
@@ -180,6 +184,7 @@ def make_corpus(d: Path, dataset: Path, run: Path) -> list[Case]:
         Case("evaluate lr=nan", "evaluate", [*c, "--config.optim.lr=nan"], "optim.lr"),
         Case("evaluate --out a file", "evaluate", [*c, "--out", str(a_file)], "a_file.txt"),
         Case("evaluate --out under a file", "evaluate", [*c, "--out", str(a_file / "ev")], "a_file.txt"),
+        *[Case(f"evaluate --out unwritable {u}", "evaluate", [*c, "--out", f"{u}/ev"], u) for u in UNWRITABLE],
         Case("evaluate damaged run", "evaluate", ["--checkpoint", str(bad_run)], "no intact checkpoint"),
         *[Case(f"evaluate dataset {k}", "evaluate", [*c, "--root", str(p), "--split", "test", "--no-progress"],
                {"nan_pose": "poses_map.txt", "short_depth": "mismatched", "extra_image": "mismatched",
@@ -190,6 +195,8 @@ def make_corpus(d: Path, dataset: Path, run: Path) -> list[Case]:
              "a_file.txt"),
         Case("train --workdir under a file", "train",
              ["--config", "configs/synthetic.py", "--workdir", str(a_file / "run")], "a_file.txt"),
+        *[Case(f"train --workdir unwritable {u}", "train",
+               ["--config", "configs/synthetic.py", "--workdir", f"{u}/run"], u) for u in UNWRITABLE],
         Case("train --config FILE:arg", "train", ["--config", "configs/synthetic.py:big", "--workdir",
                                                   str(d / "new_run")], "get_config() takes no argument"),
         *[Case(f"train {o}", "train", ["--config", "configs/synthetic.py", "--workdir", str(d / "new_run"),
@@ -207,6 +214,8 @@ def make_corpus(d: Path, dataset: Path, run: Path) -> list[Case]:
         # synthetic
         Case("synthetic --overwrite a user folder", "synthetic",
              ["--out", str(user_dir), "--scenes", "20", "--views-per-scene", "1", "--overwrite"], "user_folder"),
+        *[Case(f"synthetic --out unwritable {u}", "synthetic", ["--out", f"{u}/syn", "--scenes", "20",
+                                                                "--views-per-scene", "1"], u) for u in UNWRITABLE],
         Case("synthetic --out a file", "synthetic", ["--out", str(a_file), "--scenes", "20", "--views-per-scene", "1"],
              "a_file.txt"),
         Case("synthetic --out under a file", "synthetic",
