@@ -163,12 +163,13 @@ def same_queries(own: Evaluated, other: Evaluated) -> None:
 
 
 def labelled(evaluations: Sequence[Evaluated]) -> list[Curve]:
-    """All curves; a label that occurs more than once gets its folder appended."""
+    """All curves; a label that occurs more than once gets its folder's name appended."""
     curves = [(e.folder, c) for e in evaluations for c in e.curves]
     count: dict[str, int] = {}
     for _, c in curves:
         count[c.label] = count.get(c.label, 0) + 1
-    return [dataclasses.replace(c, label=f"{c.label} [{os.path.normpath(folder)}]") if count[c.label] > 1 else c
+    name = lambda folder: os.path.basename(os.path.normpath(folder))  # noqa: E731
+    return [dataclasses.replace(c, label=f"{c.label} [{name(folder)}]") if count[c.label] > 1 else c
             for folder, c in curves]
 
 
