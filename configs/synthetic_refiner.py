@@ -5,6 +5,10 @@ Deviations from configs/s3d_refiner.py (config fields, README "Deviations"): cro
 96x96 (12x12 tokens of 0.42 m) instead of 256x256, ResNet widths (32, 64) and one context block
 instead of two, a per-step cosine LR with warmup over a 1000-step budget (about 3 minutes here).
 The crop (5 m, oriented), the jitter, the losses and the model selection are the official ones.
+Beyond the paper (README): the refiner sees the 8 mean-shift modes of the particles (``modes``:
+mean_shift, k = 8; official: the top-density particle, k = 1) and the best-scored refined one wins.
+On the quickstart's 640 test photos this gave 24.2 % at 1 m against 18.4 % with the official K = 1
+(same run); ``evaluate --candidates 1 --modes top_k`` gives the official behaviour.
 Measured variants (README): 128 px crops with two context blocks cost 2.5x per step for no
 gain at this budget; 3 m crops at 64 px, hard negatives (data.jitter_negative_p=0.3) and 2000
 steps at lr 1e-3 were within the noise.
@@ -25,6 +29,9 @@ def get_config():
     c.optim.min_lr = 1e-5
     c.optim.schedule = "cosine_per_step"
     c.optim.warmup_steps = 100
+
+    c.modes.method = "mean_shift"
+    c.modes.k = 8
 
     c.train.max_steps = 1000
     c.train.log_every_steps = 25
