@@ -6,7 +6,8 @@ embedding MLP, + a linear map of the global image descriptor; then blocks of pos
 cross-attention whose logits get a learned bias ``MLP(4 -> 32 -> heads)`` of the map-token
 centre in each particle's frame ``[local_x, local_y, dist, dist**2]``, each with post-LN
 residuals and an FFN; head ``LN -> Linear -> GELU -> Linear(4)``. Particles never attend to each
-other, so the particle axis is just a token axis.
+other, so the particle axis is just a token axis. ``relative_bias=False`` (ours, the ablation of
+``bin/ablate``) drops the bias MLP and its parameters: plain content attention.
 
 Relative-pose features by coordinate convention (:class:`RelativePose`):
 ``legacy_normalized_v0`` uses the normalised map coordinates directly; ``metric_cell_center_v1``
@@ -156,12 +157,14 @@ class RelativeBias(nn.Module):
 
 
 class PoseMapCrossAttention(nn.Module):
-    """Particles attend to map tokens; logits biased by the particle-relative token position."""
+    """Particles attend to map tokens; logits biased by the particle-relative token position
+    (unless ``relative_bias`` is off: then the module has no ``relative_bias`` parameters)."""
 
     dim: int
     num_heads: int
     dropout: float
     relative: RelativePose
+    relative_bias_on: bool = True
 
     def setup(self):
         if self.dim % self.num_heads:
@@ -170,7 +173,8 @@ class PoseMapCrossAttention(nn.Module):
         self.key = Linear(self.dim)
         self.value = Linear(self.dim)
         self.output = Linear(self.dim)
-        self.relative_bias = RelativeBias(RELATIVE_BIAS_HIDDEN, self.num_heads)
+        if self.relative_bias_on:
+            self.relative_bias = RelativeBias(RELATIVE_BIAS_HIDDEN, self.num_heads)
         self.attn_dropout = nn.Dropout(self.dropout)
 
     def project_map(self, map_tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -184,8 +188,10 @@ class PoseMapCrossAttention(nn.Module):
         key, value = kv
         q = split_heads(self.query(pose_tokens), self.num_heads)  # [B, H, P, D]
         chex.assert_equal_shape_prefix([q, key], 2)
-        rel = self.relative.features(state, coords, wh, map_res, axis=1)  # [B, 4, P, N]
-        bias = self.relative_bias(rel)  # [B, H, P, N]
+        bias = None
+        if self.relative_bias_on:
+            rel = self.relative.features(state, coords, wh, map_res, axis=1)  # [B, 4, P, N]
+            bias = self.relative_bias(rel)  # [B, H, P, N]
         probs = self.attn_dropout(attention_weights(q, key, bias), deterministic=not train)
         return self.output(merge_heads(jnp.matmul(probs, value)))
 
@@ -197,9 +203,11 @@ class DenoiserBlock(nn.Module):
     num_heads: int
     dropout: float
     relative: RelativePose
+    relative_bias: bool = True
 
     def setup(self):
-        self.cross_attn = PoseMapCrossAttention(self.dim, self.num_heads, self.dropout, self.relative)
+        self.cross_attn = PoseMapCrossAttention(self.dim, self.num_heads, self.dropout, self.relative,
+                                                self.relative_bias)
         self.cross_norm = LayerNorm()
         self.ffn = MLP(4 * self.dim, self.dim, self.dropout)
         self.ffn_norm = LayerNorm()
@@ -224,6 +232,7 @@ class PoseDenoiser(nn.Module):
     dropout: float = 0.1
     fourier_bands: int = 4
     relative: RelativePose = RelativePose()
+    relative_bias: bool = True  # False: no relative-pose attention bias (ablation, ours)
 
     def setup(self):
         d = self.feature_dim
@@ -231,7 +240,7 @@ class PoseDenoiser(nn.Module):
         self.time_embedding = MLP(2 * d, d)
         self.image_global_projection = Linear(d)
         self.blocks = [
-            DenoiserBlock(d, self.num_heads, self.dropout, self.relative)
+            DenoiserBlock(d, self.num_heads, self.dropout, self.relative, self.relative_bias)
             for _ in range(self.num_layers)
         ]
         self.output_norm = LayerNorm()

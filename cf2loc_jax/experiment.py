@@ -142,6 +142,22 @@ REFINER_CROP_FIELDS = {  # data field <- model field
 }
 
 
+def _merge_defaults(defaults: dict, values: dict) -> dict:
+    out = dict(defaults)
+    for k, v in values.items():
+        out[k] = _merge_defaults(defaults[k], v) if isinstance(v, dict) and isinstance(defaults.get(k), dict) else v
+    return out
+
+
+def model_section(config: ml_collections.ConfigDict) -> dict:
+    """``config.model`` as plain JSON with every field the section lacks at its default: a run
+    written before a model field was added compares equal to the same model written after."""
+    from cf2loc_jax import configlib
+
+    base = refiner_base() if config.get("stage", 1) == 2 else stage1_base()
+    return _merge_defaults(configlib.plain(base.model), configlib.plain(config.model))
+
+
 def _build(cls, section: ml_collections.ConfigDict | dict, name: str, drop: tuple[str, ...] = ()):
     """``cls(**section)`` with nested dataclasses, lists as tuples, and one-line errors."""
     values = dict(section.to_dict() if isinstance(section, ml_collections.ConfigDict) else section)

@@ -66,6 +66,9 @@ class Stage1Config:
     coordinate_convention: str = LEGACY_CONVENTION  # diffusion_coordinate_convention
     metric_relative_max_m: float = 20.0  # diffusion_metric_relative_max_m
     metric_relative_scale_m: float = 5.0  # diffusion_metric_relative_scale_m
+    # Ours, on officially: False drops the denoiser's relative-pose attention bias and its
+    # parameters (the ablation of bin/ablate); official checkpoints always have it.
+    relative_bias: bool = True
 
     def __post_init__(self):
         checks = [
@@ -185,6 +188,7 @@ class Stage1Model(nn.Module):
             relative=RelativePose(
                 c.coordinate_convention, c.metric_relative_max_m, c.metric_relative_scale_m
             ),
+            relative_bias=c.relative_bias,
         )
 
         if c.depth_head:

@@ -485,7 +485,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
     saved = os.path.join(workdir, checkpoints.CONFIG_FILE)
     if os.path.exists(saved):
         old = checkpoints.read_config(workdir)
-        if configlib.plain(old.model) != configlib.plain(config.model):
+        if experiment.model_section(old) != experiment.model_section(config):
             raise InputError("workdir holds a run with a different model config; use a new --workdir", workdir)
     if primary:
         checkpoints.stage_config(workdir, config)  # a failed resume leaves config.json as it was

@@ -171,7 +171,8 @@ def stage1_entries(config: Stage1Config) -> list[Entry]:
         k, q = f"denoiser.blocks.{i}.", dn + (f"blocks_{i}",)
         for name in ("query", "key", "value", "output"):
             out += _linear(k + f"cross_attn.{name}", q + ("cross_attn", name))
-        out += _mlp(k + "cross_attn.relative_bias", q + ("cross_attn", "relative_bias"))
+        if config.relative_bias:  # always in official checkpoints; absent in our ablation
+            out += _mlp(k + "cross_attn.relative_bias", q + ("cross_attn", "relative_bias"))
         out += _norm(k + "cross_norm", q + ("cross_norm",))
         out += _mlp(k + "ffn", q + ("ffn",), second=3)
         out += _norm(k + "ffn_norm", q + ("ffn_norm",))

@@ -120,7 +120,8 @@ def test_torchsave_matches_torch_load(tmp_path):
 
 
 def test_rules_cover_every_model_field_and_official_key():
-    fields = {f.name for f in dataclasses.fields(Stage1Config)} - {"vit", "cnn_channels", "map_resnet_widths", "depth_head", "depth_columns"}  # ours only
+    fields = {f.name for f in dataclasses.fields(Stage1Config)} - {"vit", "cnn_channels", "map_resnet_widths", "depth_head", "depth_columns",
+                                                                "relative_bias"}  # ours only
     model_rules = [r for r in convert.RULES if r.kind == convert.MODEL]
     assert sorted(r.ours[0].removeprefix("model.") for r in model_rules) == sorted(fields)
     officials = [r.official for r in convert.RULES]
