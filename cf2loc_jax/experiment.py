@@ -67,7 +67,9 @@ def stage1_base() -> ml_collections.ConfigDict:
     c.diffusion.theta_loss_weight = 1.0
 
     c.modes = ml_collections.ConfigDict()
-    c.modes.method = "top_k"  # official pick; "mean_shift" = true KDE local maxima (paper text)
+    # official pick; "mean_shift" = true KDE local maxima (paper text); "mean" / "first" = no mode
+    # selection (the mean of the particles / the first one: bin/ablate's baselines)
+    c.modes.method = "top_k"
     c.modes.k = 1
     c.modes.sigma_m = 0.75
     c.modes.sigma_deg = 20.0

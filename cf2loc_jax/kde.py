@@ -17,6 +17,12 @@ Two ways to pick ``k`` candidates, selected by :func:`select_modes`'s ``method``
   greedy non-maximum suppression of the end points in order of their density, and the ``k``
   densest survivors. Fixed shapes: fewer than ``k`` modes are padded with ``valid = False``.
 
+Two baselines without mode selection, for the paper's Table 3 ablation (``bin/ablate``):
+
+* ``"mean"``: the average of the particles (arithmetic ``xy``, circular ``θ``), "naively
+  averaging diffusion samples"; one candidate, the other ``k - 1`` padded as invalid.
+* ``"first"``: the first ``k`` particles as drawn (single diffusion samples).
+
 Everything is batched over a leading query axis ``B``, vectorised and ``jit``-able.
 """
 
@@ -40,7 +46,7 @@ MEAN_SHIFT_ITERS = 10  # Gaussian mean-shift contracts a cluster of spread s by 
 # mean-shift end points of one maximum and keeps distinct maxima apart.
 NMS_RADIUS_M = SIGMA_M
 NMS_RADIUS_DEG = SIGMA_DEG
-MODE_METHODS = ("top_k", "mean_shift")
+MODE_METHODS = ("top_k", "mean_shift", "mean", "first")
 
 
 class Modes(NamedTuple):
@@ -195,6 +201,26 @@ def find_modes(
     return _nms_top_k(peaks, density, resolution, k, nms_radius_m, nms_radius_deg)
 
 
+def particle_mean(poses: jax.Array) -> jax.Array:
+    """The average pose ``[B, 3]`` of particles ``[B, P, 3]``: mean ``xy``, circular mean ``θ``."""
+    chex.assert_rank(poses, 3)
+    theta = jnp.arctan2(jnp.mean(jnp.sin(poses[..., 2]), -1), jnp.mean(jnp.cos(poses[..., 2]), -1))
+    return jnp.concatenate([jnp.mean(poses[..., :2], axis=1), wrap_angle(theta)[:, None]], axis=-1)
+
+
+def _baseline_modes(poses: jax.Array, resolution: float | jax.Array, method: str, k: int, sigma_m: float,
+                    sigma_deg: float) -> Modes:
+    """``"mean"`` or ``"first"`` candidates (no mode selection), with their KDE density."""
+    _check_k(k, poses.shape[1])
+    if method == "mean":
+        mean = jnp.repeat(particle_mean(poses)[:, None], k, axis=1)
+        valid = jnp.broadcast_to(jnp.arange(k) == 0, mean.shape[:2])
+    else:
+        mean, valid = poses[:, :k], jnp.ones(poses.shape[:1] + (k,), dtype=bool)
+    density = jnp.sum(kernel_weights(mean, poses, resolution, sigma_m, sigma_deg), axis=-1)
+    return Modes(mean, jnp.where(valid, density, 0.0), valid)
+
+
 def select_modes(
     poses: jax.Array,
     resolution: float | jax.Array,
@@ -208,7 +234,8 @@ def select_modes(
 ) -> Modes:
     """Candidate poses for the refiner by ``method`` (a config string, one of :data:`MODE_METHODS`).
 
-    ``"top_k"`` ignores ``iters`` and the NMS radii; its candidates are always valid.
+    ``"top_k"`` ignores ``iters`` and the NMS radii; its candidates are always valid; so are
+    ``"first"``'s, while ``"mean"`` has one valid candidate.
     """
     if method == "top_k":
         density = kde_density(poses, resolution, sigma_m, sigma_deg)
@@ -216,4 +243,6 @@ def select_modes(
         return Modes(top_poses, top_density, jnp.ones(top_density.shape, dtype=bool))
     if method == "mean_shift":
         return find_modes(poses, resolution, sigma_m, sigma_deg, k, iters, nms_radius_m, nms_radius_deg)
+    if method in ("mean", "first"):
+        return _baseline_modes(poses, resolution, method, k, sigma_m, sigma_deg)
     raise ValueError(f"unknown mode selection method {method!r}; expected one of {MODE_METHODS}")

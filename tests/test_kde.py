@@ -143,6 +143,23 @@ def test_nms_radius_merges_modes():
     np.testing.assert_allclose(merged.poses[0, 0], apart.poses[0, 0])
 
 
+def test_mean_and_first_particle_baselines():
+    # One cluster straddling theta = 0 / 2*pi: the circular mean is near 0, an arithmetic one near pi.
+    poses = _mixture(5, [(1.0, 200.0, 150.0, 0.0, 0.3, 8.0)])[None]
+    assert np.ptp(poses[0, :, 2]) > math.pi  # the cluster does wrap
+    mean = select(poses, RES, method="mean", k=K)
+    np.testing.assert_allclose(mean.poses[0, 0, :2], poses[0, :, :2].mean(0), rtol=1e-5)
+    assert np.degrees(G.angle_error(float(mean.poses[0, 0, 2]), 0.0)) < 3.0
+    np.testing.assert_array_equal(mean.valid[0], [True, False, False, False, False])
+    np.testing.assert_array_equal(mean.poses[0, 1:], np.broadcast_to(mean.poses[0, :1], (K - 1, 3)))
+    probe = np.asarray(kernel(np.asarray(mean.poses[:, :1]), poses, RES)).sum(-1)
+    np.testing.assert_allclose(mean.density[0], [probe[0, 0], 0, 0, 0, 0], rtol=1e-5)
+    first = select(poses, RES, method="first", k=K)
+    np.testing.assert_array_equal(first.poses[0], poses[0, :K])
+    assert bool(first.valid.all())
+    np.testing.assert_allclose(first.density[0], np.asarray(density_of(poses, RES))[0, :K], rtol=1e-5)
+
+
 def test_batch_matches_single_queries():
     wrapped_pair = [(0.7, 50.0, 60.0, 6.0, 0.3, 8.0), (0.3, 300.0, 60.0, 0.5, 0.3, 8.0)]
     components = [THREE_MODES, wrapped_pair, THREE_MODES[::-1]]
