@@ -67,7 +67,9 @@ def stage1_base() -> ml_collections.ConfigDict:
     c.diffusion.theta_loss_weight = 1.0
 
     c.modes = ml_collections.ConfigDict()
-    c.modes.method = "top_k"  # official pick; "mean_shift" = true KDE local maxima (paper text)
+    # official pick; "mean_shift" = true KDE local maxima (paper text); "mean" / "first" = no mode
+    # selection (the mean of the particles / the first one: bin/ablate's baselines)
+    c.modes.method = "top_k"
     c.modes.k = 1
     c.modes.sigma_m = 0.75
     c.modes.sigma_deg = 20.0
@@ -140,6 +142,22 @@ REFINER_CROP_FIELDS = {  # data field <- model field
     "refiner_crop_out_size": "crop_out_size",
     "refiner_oriented_crop": "oriented_crop",
 }
+
+
+def _merge_defaults(defaults: dict, values: dict) -> dict:
+    out = dict(defaults)
+    for k, v in values.items():
+        out[k] = _merge_defaults(defaults[k], v) if isinstance(v, dict) and isinstance(defaults.get(k), dict) else v
+    return out
+
+
+def model_section(config: ml_collections.ConfigDict) -> dict:
+    """``config.model`` as plain JSON with every field the section lacks at its default: a run
+    written before a model field was added compares equal to the same model written after."""
+    from cf2loc_jax import configlib
+
+    base = refiner_base() if config.get("stage", 1) == 2 else stage1_base()
+    return _merge_defaults(configlib.plain(base.model), configlib.plain(config.model))
 
 
 def _build(cls, section: ml_collections.ConfigDict | dict, name: str, drop: tuple[str, ...] = ()):
