@@ -13,7 +13,7 @@ import statistics
 import time
 from typing import Callable
 
-AREAS = ("synthetic", "data", "kde", "stage1", "stage2")
+AREAS = ("synthetic", "data", "kde", "stage1", "stage2", "throughput", "train_step", "compile")
 
 
 def machine() -> dict:

@@ -6,8 +6,10 @@ the S3D layout (PNG photos of 360x640, 0.02 m/px maps). Two worker processes, an
 in-process loader (0 workers) as the baseline of the same run. The first batch (worker
 start-up) is timed apart; throughput is samples/s over windows of several batches, median of
 the windows. ``training_step`` is what the loader must keep up with: samples/s that one
-jitted stage-1 update step of ``configs/s3d.py`` (batch 8, random ViT) consumes on this machine,
-measured in a child process after the loader runs; ``loader_vs_training`` is the ratio.
+jitted stage-1 update step of ``configs/s3d.py`` (batch 8, random ViT) consumes on this machine
+(:func:`cf2loc_jax.bench.train_step.training_step_rate`), measured in a child process after the
+loader runs; ``loader_vs_training`` is the ratio. The step against the official one, and what
+its frozen ViT costs, are the ``train_step`` area.
 """
 
 from __future__ import annotations
@@ -63,73 +65,10 @@ def _measure(ds, stage: int, workers: int, windows: int, per_window: int) -> dic
             "first_batch_s": round(first, 2)}
 
 
-def training_step_rate(config_file: str = "s3d.py", batch: int = BATCH, steps: int = 3) -> dict:
-    """Samples/s of the jitted stage-1 update step of ``configs/CONFIG_FILE`` (steady state)."""
-    import jax
-
-    from cf2loc_jax import configlib, experiment, sharding, train
-
-    runtime.tune_allocator()
-    config = configlib.load(ROOT / "configs" / config_file,
-                            [f"--config.data.batch_size={batch}", "--config.model.dav2_checkpoint="])
-    model, mesh = experiment.build_model(config), sharding.make_mesh(1)
-    state, tx = train.create_state(model, config, jax.random.PRNGKey(0), 1000)
-    lr_fn = train.lr_schedule(config.optim, 1000, config.train.epochs, config.train.max_steps)
-    state = sharding.put_replicated(state, mesh)
-    step = train.jit_train_step(model, tx, config, lr_fn, mesh, state)
-    host = experiment.example_batch(config, batch)
-    host["wh"][:], host["resolution"][:], host["pose"][:] = 256, 0.02, 100  # a pose inside a 256 px map
-    device_batch = sharding.put_batch(host, mesh)
-    t0 = time.perf_counter()
-    state, logs = step(state, device_batch)
-    jax.block_until_ready(logs)
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(steps):
-        t = time.perf_counter()
-        state, logs = step(state, device_batch)
-        jax.block_until_ready(logs)
-        times.append(time.perf_counter() - t)
-    return {"config": config_file, "batch": batch, "step_s_median": round(statistics.median(times), 3),
-            "samples_per_s": round(batch / statistics.median(times), 2), "compile_and_first_step_s": round(first, 1),
-            "steps": steps}
-
-
-def training_step_memory(config_file: str = "s3d.py", batch: int = BATCH) -> dict:
-    """XLA's buffer sizes and FLOP count of the stage-1 update step of ``configs/CONFIG_FILE``
-    (compiled, not run), with the ViT frozen (the default) and, for comparison, trained.
-
-    A frozen backbone keeps no activations for a backward pass and costs none: its temporaries
-    and FLOPs must stay near the forward pass's (``vit_forward``), well below the trained ViT's."""
-    import functools
-
-    import jax
-
-    from cf2loc_jax import configlib, experiment, train
-    from cf2loc_jax.bench.stage1 import Compiled
-
-    out = {"config": config_file, "batch": batch}
-    for name, frozen in (("frozen_vit", True), ("trained_vit", False)):
-        config = configlib.load(ROOT / "configs" / config_file, [
-            f"--config.data.batch_size={batch}", "--config.model.dav2_checkpoint=",
-            f"--config.model.freeze_image_backbone={frozen}"])
-        model = experiment.build_model(config)
-        state, tx = train.create_state(model, config, jax.random.PRNGKey(0), 1000)
-        lr_fn = train.lr_schedule(config.optim, 1000, config.train.epochs, config.train.max_steps)
-        host = experiment.example_batch(config, batch)
-        step = functools.partial(train.train_step, loss_fn=train.stage1_loss_fn(model, config), tx=tx, lr_fn=lr_fn)
-        c = Compiled(step, state, host, {})
-        out[name] = dict(c.memory(), gflops=round(c.flops / 1e9, 1), compile_s=round(c.compile_s, 1))
-        if frozen:
-            vit = Compiled(lambda v, im: model.apply(v, im, method=type(model).backbone_features),
-                           {"params": state.params}, host["image"])
-            out["vit_forward"] = dict(vit.memory(), gflops=round(vit.flops / 1e9, 1))
-    return out
-
-
 def _training_step_in_child(steps: int) -> dict:
     """:func:`training_step_rate` in a fresh process: the tuned XLA flags apply only before JAX starts."""
-    code = f"import json; from cf2loc_jax.bench import data; print(json.dumps(data.training_step_rate(steps={steps})))"
+    code = ("import json; from cf2loc_jax.bench import train_step; "
+            f"print(json.dumps(train_step.training_step_rate(steps={steps})))")
     env = dict(os.environ, XLA_FLAGS=runtime.merge_xla_flags(os.environ.get("XLA_FLAGS", "")))
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, check=True, capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -153,8 +92,6 @@ def run(quick: bool) -> dict:
         }
     training = _training_step_in_child(1 if quick else 3)
     results["training_step"] = training
-    if not quick:  # two official-size compiles (~2 minutes): the frozen ViT keeps no backward
-        results["training_step_memory"] = training_step_memory()
     results["loader_vs_training"] = round(results[f"stage1_{WORKERS}_workers"]["samples_per_s"] / training["samples_per_s"], 1)
     return {
         "results": results,

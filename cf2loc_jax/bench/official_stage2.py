@@ -17,6 +17,11 @@ Timed pieces (batch 1, ``torch.inference_mode``), the body of the query loop of
 - ``refiner``: the refiner forward on the crops and image tokens + ``apply_local_delta_to_pose``;
 - ``end_to_end``: all of the above and the ``argmax`` over the scores (``refine_candidates``).
 
+:meth:`OfficialTwoStage.batched_query` is the same query for a batch of B queries (for
+``bench.throughput``): the official eval loop runs one query at a time, so it batches what its
+functions take batched (stage 1, the image encoding, the refiner forward) and crops on the host
+query by query.
+
 Not timed on either side: reading the map from disk (``load_refiner_map_np``).
 """
 
@@ -70,57 +75,89 @@ class OfficialTwoStage(Official):
         spec.loader.exec_module(self.eval_module)
         return self
 
+    def _candidates(self, x: dict):
+        """Stage 1 of the eval loop for a batch ``x``: the particles ``[B, P, 3]`` and the
+        ``top_k`` densest of them per query ``[B, K, 3]``."""
+        t, m = self.torch, self.model
+        tokens, coords, glob = m.condition_encoder(x["image"], x["floorplan"])
+        poses = m.sample_from_context(tokens, coords, glob, x["wh"])
+        _, density = m.select_pose_mode(poses)
+        index = t.topk(density, k=self.top_k, dim=1).indices
+        return poses, t.take_along_dim(poses, index[..., None], dim=1)
+
+    def _crops(self, raw_map: np.ndarray, cand):
+        """``build_local_maps`` (host OpenCV crops of ``raw_map``) for candidates ``[K, 3]``."""
+        cfg = self.refiner_config
+        return self.eval_module.build_local_maps(
+            raw_map, cand, crop_size_meters=float(cfg["refiner_crop_size_meters"]),
+            map_res=float(cfg["datasets"]["map_res"]), output_size=int(cfg["refiner_crop_output_size"]),
+            representation=cfg["datasets"]["refiner_floorplan_representation"],
+            oriented=bool(cfg["datasets"]["refiner_oriented_crop"]),
+        )
+
+    def _refine(self, local, cand, wh, tokens):
+        """The refiner forward on crops ``[N, C, S, S]`` of candidates ``[N, 3]`` +
+        ``apply_local_delta_to_pose``: the refined poses ``[N, 3]`` and their score logits."""
+        out = self.refiner(None, local, cand, wh, tokens)
+        res = float(self.refiner_config["datasets"]["map_res"])
+        refined = self.eval_module.apply_local_delta_to_pose(cand, out["delta_xy_m"], out["delta_theta"],
+                                                             map_res=res, wh=wh)
+        return refined, out["score_logit"]
+
+    def _timed(self, fn: Callable[[], object]) -> Callable[[], object]:
+        def timed():
+            with self.torch.inference_mode():
+                return fn()
+        return timed
+
     def two_stage_pieces(self, x: dict, raw_map: np.ndarray) -> dict[str, Callable[[], object]]:
         """Zero-argument callables for the timed pieces (module docstring) of one query ``x``
         (:meth:`inputs`) on the full-resolution uint8 map ``raw_map [H, W]``."""
-        t, m, ev = self.torch, self.model, self.eval_module
-        cfg = self.refiner_config
-        res = float(cfg["datasets"]["map_res"])
+        t, ev = self.torch, self.eval_module
         device = t.device("cpu")
 
         def candidates():
-            tokens, coords, glob = m.condition_encoder(x["image"], x["floorplan"])
-            poses = m.sample_from_context(tokens, coords, glob, x["wh"])
-            _, density = m.select_pose_mode(poses)
-            return poses[0, t.topk(density[0], k=self.top_k).indices]
-
-        def crop(cand):
-            return ev.build_local_maps(
-                raw_map, cand, crop_size_meters=float(cfg["refiner_crop_size_meters"]), map_res=res,
-                output_size=int(cfg["refiner_crop_output_size"]),
-                representation=cfg["datasets"]["refiner_floorplan_representation"],
-                oriented=bool(cfg["datasets"]["refiner_oriented_crop"]),
-            )
+            return self._candidates(x)[1][0]
 
         def end_to_end():
             cand = candidates()
             tokens = self.refiner.refiner.encode_image(x["image"])
-            refined, scores = ev.refine_candidates(self.refiner, tokens, raw_map, cand, x["wh"], cfg, device)
+            refined, scores = ev.refine_candidates(self.refiner, tokens, raw_map, cand, x["wh"],
+                                                   self.refiner_config, device)
             return refined[t.argmax(scores)]
 
         with t.inference_mode():
             cand = candidates()
             tokens = self.refiner.refiner.encode_image(x["image"])
-            local = crop(cand)
+            local = self._crops(raw_map, cand)
         wh = x["wh"].expand(len(cand), -1)
-
-        def refine():
-            out = self.refiner(None, local, cand, wh, tokens.expand(len(cand), -1, -1))
-            return ev.apply_local_delta_to_pose(cand, out["delta_xy_m"], out["delta_theta"], map_res=res, wh=wh)
-
-        def run(fn):
-            def timed():
-                with t.inference_mode():
-                    return fn()
-            return timed
-
         return {
-            "stage1": run(candidates),
-            "encode_image": run(lambda: self.refiner.refiner.encode_image(x["image"])),
-            "crop": run(lambda: crop(cand)),
-            "refiner": run(refine),
-            "end_to_end": run(end_to_end),
+            "stage1": self._timed(candidates),
+            "encode_image": self._timed(lambda: self.refiner.refiner.encode_image(x["image"])),
+            "crop": self._timed(lambda: self._crops(raw_map, cand)),
+            "refiner": self._timed(lambda: self._refine(local, cand, wh, tokens.expand(len(cand), -1, -1))),
+            "end_to_end": self._timed(end_to_end),
         }
+
+    def batched_query(self, x: dict, raw_map: np.ndarray) -> Callable[[], object]:
+        """The whole query for a batch ``x`` of B queries, batched as far as the official
+        functions allow (its eval loop runs one query at a time): stage 1 and the refiner's
+        image encoding over the batch, the host crops query by query (``build_local_maps``), one
+        refiner forward over all B x K crops; returns the final poses ``[B, 3]``."""
+        t = self.torch
+
+        def query():
+            _, cand = self._candidates(x)
+            b, k = cand.shape[:2]
+            tokens = self.refiner.refiner.encode_image(x["image"])
+            local = t.cat([self._crops(raw_map, c) for c in cand])
+            flat = cand.reshape(b * k, 3)
+            refined, scores = self._refine(local, flat, x["wh"].repeat_interleave(k, 0),
+                                           tokens.repeat_interleave(k, 0))
+            best = t.argmax(scores.reshape(b, k), dim=1)
+            return refined.reshape(b, k, 3)[t.arange(b), best]
+
+        return self._timed(query)
 
     def two_stage_reference(self, x: dict, raw_map: np.ndarray, noise: np.ndarray) -> dict[str, np.ndarray]:
         """The official candidates, crops and final pose from the initial particles ``noise``."""
