@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import platform
+import resource
 import statistics
 import time
 from typing import Callable
@@ -52,3 +53,40 @@ def median_time(fn: Callable[[], object], repeats: int, warmup: int = 1) -> dict
         fn()
         times.append((time.perf_counter() - t0) * 1e3)
     return {"median_ms": statistics.median(times), "min_ms": min(times), "repeats": repeats}
+
+
+def _machine_busy_s() -> float | None:
+    """CPU seconds all cores have been busy since boot (``/proc/stat``; None where there is none)."""
+    try:
+        with open("/proc/stat") as f:
+            fields = [int(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    user, nice, system, _idle, _iowait, irq, softirq, steal = (fields + [0] * 8)[:8]
+    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+
+
+def _own_cpu_s() -> float:
+    """CPU seconds of this process and of its waited-for children."""
+    return sum(r.ru_utime + r.ru_stime for r in (resource.getrusage(resource.RUSAGE_SELF),
+                                                  resource.getrusage(resource.RUSAGE_CHILDREN)))
+
+
+class OthersCPU:
+    """``with OthersCPU() as o: ...`` -> ``o.share``: the CPU time other processes used during
+    the block, as a share of all cores' time (0 = the machine was ours, 0.5 on 2 cores = another
+    process took a full core). Load averages lag by a minute; this does not. None without ``/proc/stat``."""
+
+    share: float | None = None
+
+    def __enter__(self) -> "OthersCPU":
+        self._t, self._busy, self._own = time.perf_counter(), _machine_busy_s(), _own_cpu_s()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        busy = _machine_busy_s()
+        if busy is None or self._busy is None:
+            return
+        wall = time.perf_counter() - self._t
+        others = (busy - self._busy) - (_own_cpu_s() - self._own)
+        self.share = round(max(0.0, others) / (wall * (os.cpu_count() or 1)), 3)

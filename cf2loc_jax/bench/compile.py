@@ -13,7 +13,8 @@ the cache) and ``warm`` (the same command again, reading the cache). Each run re
   with ``JAX_LOG_COMPILES=1`` ("Finished XLA compilation of ...", "jaxpr to MLIR module
   conversion", "tracing"); on a cache hit "XLA compilation" is the cache read;
   ``programs``, ``cache_hits``, ``largest_compile`` (name and seconds);
-- ``pose``: the final pose printed, which must be the same in both runs.
+- ``pose``: the final pose printed, which must be the same in both runs;
+- ``others_cpu_share``: the CPU time other processes took meanwhile (:class:`cf2loc_jax.bench.OthersCPU`).
 
 ``import_s``: ``python -c "import cf2loc_jax.localize"`` (the floor under both).
 
@@ -38,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from cf2loc_jax import bench
 from cf2loc_jax.bench import stage1 as bench1
 from cf2loc_jax.bench import stage2 as bench2
 from cf2loc_jax.bench import throughput
@@ -116,14 +118,16 @@ def localize_once(args: list[str], cache: Path) -> dict:
     env = dict(os.environ, CF2LOC_XLA_CACHE=str(cache), JAX_LOG_COMPILES="1")
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "cf2loc_jax.localize", *args], cwd=ROOT, env=env,
-                       capture_output=True, text=True)
+    with bench.OthersCPU() as others:
+        r = subprocess.run([sys.executable, "-m", "cf2loc_jax.localize", *args], cwd=ROOT, env=env,
+                           capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if r.returncode != 0:
         raise RuntimeError(f"localize failed ({r.returncode}): {r.stderr[-2000:]}")
     pose = json.loads(r.stdout)["pose"]
     return dict(wall_s=round(wall, 2), **parse_log(r.stderr), pose=[pose["x_px"], pose["y_px"], pose["theta_rad"]],
-                cache_files=sum(1 for _ in cache.iterdir()), load_average_1min_start=round(load, 2))
+                cache_files=sum(1 for _ in cache.iterdir()), load_average_1min_start=round(load, 2),
+                others_cpu_share=others.share)
 
 
 def import_seconds() -> float:

@@ -16,8 +16,11 @@ one key per query):
   eval loop's functions, batched where they take a batch) at B = 1, 8, 32;
   ``ours_vs_official``: ours / official queries/s at the same B.
 
-Each entry: median (and min) ms per call of B queries after one warm-up call, ``queries_per_s``
-= B / median, the worker's 1-minute load average at its start, and memory: ``peak_rss_mb``
+Each entry: median (and min) ms per call of B queries after ``warmup`` untimed calls (one, none
+at B >= 16 where a call takes 15-40 s, so that the piece stays near 6 minutes), ``queries_per_s``
+= B / median, the worker's 1-minute load average at its start, ``others_cpu_share`` (the
+CPU time other processes took while it was timed, :class:`cf2loc_jax.bench.OthersCPU`: well
+above 0 means the numbers were measured on a shared machine), and memory: ``peak_rss_mb``
 (``ru_maxrss`` of the worker at the end: Python, the libraries (JAX's CPU client in both), the
 weights and the query),
 ``peak_rss_mb_before_query`` (the same before the query: ours before compiling it, the
@@ -53,7 +56,8 @@ SIZES = ("official", "synthetic")
 BATCHES = (1, 2, 4, 8, 16, 32)
 OFFICIAL_BATCHES = (1, 8, 32)
 QUICK_BATCHES = (1, 2)
-REPEATS = {1: 5, 2: 5, 4: 5, 8: 3, 16: 2, 32: 2}  # timed calls after one warm-up
+REPEATS = {1: 5, 2: 5, 4: 5, 8: 3, 16: 2, 32: 2}  # timed calls
+WARMUPS = {16: 0, 32: 0}  # untimed calls before them (default 1): a call at B >= 16 takes 15-40 s
 QUICK_REPEATS = 2
 SIDES = ("ours", "official")
 
@@ -102,10 +106,20 @@ def batch_inputs(config, batch: int) -> dict:
     return x
 
 
+def _timed(query, batch: int, repeats: int) -> dict:
+    """:func:`cf2loc_jax.bench.median_time` of ``query`` and the other processes' CPU share meanwhile."""
+    warmup = WARMUPS.get(batch, 1)
+    with bench.OthersCPU() as others:
+        timing = bench.median_time(query, repeats, warmup)
+    return dict(timing, warmup=warmup, others_cpu_share=others.share)
+
+
 def _entry(batch: int, timing: dict, rss_before: float, load: float) -> dict:
     rss = bench1._peak_rss_mb()
     return {"batch": batch, "median_ms": round(timing["median_ms"], 1), "min_ms": round(timing["min_ms"], 1),
-            "repeats": timing["repeats"], "queries_per_s": round(batch / (timing["median_ms"] / 1e3), 3),
+            "repeats": timing["repeats"], "warmup": timing["warmup"],
+            "queries_per_s": round(batch / (timing["median_ms"] / 1e3), 3),
+            "others_cpu_share": timing["others_cpu_share"],
             "peak_rss_mb": rss, "peak_rss_mb_before_query": rss_before, "query_rss_mb": round(rss - rss_before, 1),
             "load_average_1min_start": round(load, 2)}
 
@@ -123,7 +137,7 @@ def our_worker(size: str, batch: int, repeats: int) -> dict:
     before = bench1._peak_rss_mb()
     query = bench2.two_stage(s1, r, sampler, v1, vr, x)
     compiled = bench1._peak_rss_mb()
-    timing = bench.median_time(query, repeats)
+    timing = _timed(query, batch, repeats)
     return dict(_entry(batch, timing, before, load), compile_s=round(query.compile_s, 2), xla=query.memory(),
                 peak_rss_mb_after_compile=compiled)
 
@@ -140,7 +154,7 @@ def official_worker(size: str, batch: int, repeats: int) -> dict:
         ox = official.inputs(x["image"], x["floorplan"], x["wh"])
         query = official.batched_query(ox, x["full_map"][0, ..., 0].astype(np.uint8))
         before = bench1._peak_rss_mb()
-        timing = bench.median_time(query, repeats)
+        timing = _timed(query, batch, repeats)
         return _entry(batch, timing, before, load)
 
 

@@ -13,7 +13,9 @@ cf2loc_jax.bench.train_step [--quick]`` prints the same JSON.
   step; ``configure_optimizers``'s optimizer, the official S3D config, the module in train mode
   with its frozen backbone in eval mode) on the same batch, calls alternating round by round
   (:func:`cf2loc_jax.bench.stage1.interleaved`, one warm-up call each); ``official_vs_ours`` is
-  the median of per-round ratios. Weights: random on both sides (speed does not depend on them).
+  the median of per-round ratios; ``others_cpu_share``: the CPU time other processes took
+  meanwhile (:class:`cf2loc_jax.bench.OthersCPU`). Weights: random on both sides (speed does
+  not depend on them).
 - ``costs``: XLA's view of the compiled programs (``memory_analysis``: temporaries = the
   activations kept for the backward pass and other scratch; ``cost_analysis``: FLOPs) of our
   step with the backbone frozen (the default), the same step with
@@ -43,7 +45,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cf2loc_jax import runtime
+from cf2loc_jax import bench, runtime
 from cf2loc_jax.bench import stage1 as bench1
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -242,13 +244,15 @@ def worker(quick: bool) -> dict:
             fns["official"] = official_step(official, host)
             results["official_trainable_parameters"] = sum(p.numel() for p in official.model.parameters()
                                                            if p.requires_grad)
-        times = bench1.interleaved(fns, rounds, "training step")
+        with bench.OthersCPU() as others:
+            times = bench1.interleaved(fns, rounds, "training step")
     step = {k: bench1._summary(v) for k, v in times.items()}
     if why_not is None:
         step["official_vs_ours"] = round(bench1._paired_ratio(times["official"], times["ours"]), 3)
         step["samples_per_s"] = {k: round(batch / (step[k]["median_ms"] / 1e3), 2) for k in ("ours", "official")}
     else:
         step["official"] = f"not measured: {why_not}"
+    step["others_cpu_share"] = others.share
     results["step"] = step
     results["costs"] = costs
     results["settings"] = {"cpus": cpus, "threads": len(cpus), "xla_flags": os.environ.get("XLA_FLAGS", ""),
