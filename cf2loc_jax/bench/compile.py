@@ -66,6 +66,7 @@ HEADLINE = (
     ("localize, official size, warm cache", "results/official/warm/wall_s", "s", ""),
     ("of which XLA compilation, official, cold", "results/official/cold/xla_compile_s", "s", ""),
     ("of which XLA compilation, official, warm", "results/official/warm/xla_compile_s", "s", ""),
+    ("other processes' CPU share, official, cold", "results/official/cold/others_cpu_share", "", "0 = machine idle"),
 )
 
 

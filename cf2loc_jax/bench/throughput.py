@@ -74,6 +74,8 @@ HEADLINE = (
     ("ours' peak queries/s", "results/peak/queries_per_s", "q/s", ""),
     ("peak RSS, ours, batch 32", "results/ours/32/peak_rss_mb", "MB", ""),
     ("peak RSS, official, batch 32", "results/official/32/peak_rss_mb", "MB", ""),
+    ("other processes' CPU share, ours batch 32", "results/ours/32/others_cpu_share", "", "0 = machine idle"),
+    ("other processes' CPU share, official batch 32", "results/official/32/others_cpu_share", "", "0 = machine idle"),
 )
 
 

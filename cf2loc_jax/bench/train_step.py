@@ -69,6 +69,7 @@ HEADLINE = (
     ("training step, ours (s3d.py, batch 8)", "results/step/ours/median_ms", "ms", ""),
     ("training step, official Lightning", "results/step/official/median_ms", "ms", ""),
     ("official / ours, training step", "results/step/official_vs_ours", "x", ""),
+    ("other processes' CPU share, training step", "results/step/others_cpu_share", "", "0 = machine idle"),
     ("step temporaries, frozen ViT", "results/costs/frozen/temp_size_mb", "MB", ""),
     ("step temporaries, ViT trained", "results/costs/unfrozen/temp_size_mb", "MB", ""),
     ("step GFLOP, frozen ViT", "results/costs/frozen/gflops", "GFLOP", ""),
