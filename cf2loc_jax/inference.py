@@ -280,8 +280,8 @@ def load_stage1(run_dir: str, overrides: tuple[str, ...] = (), which: str = "bes
 class LoadedRun:
     """A run directory ready for inference: stage 1 always, the refiner when the run has one.
 
-    ``config`` is the stage-1 config with the overrides: it decides the data pipeline, the
-    sampler and the candidates (``modes``) for both stages."""
+    ``config`` is the stage-1 config with the refiner run's ``modes`` (its candidates) and the
+    overrides: it decides the data pipeline, the sampler and the candidates for both stages."""
 
     config: Any
     stage1: Stage1Model
@@ -327,7 +327,9 @@ def load_run(run_dir: str, overrides: tuple[str, ...] = (), coarse_only: bool = 
         raise InputError(f"unknown model stage {stage!r} in the run's config", run_dir)
     _check_overrides(run_dir, overrides)
     s1_dir = stage1_dir_of(run_dir, config)
-    s1_config, s1_model, s1_vars, s1_meta = load_stage1(s1_dir, overrides)
+    # The refiner run says which candidates it refines (its config's ``modes``); the user's overrides win.
+    own_modes = tuple(f"--config.modes.{k}={v}" for k, v in config.get("modes", {}).items())
+    s1_config, s1_model, s1_vars, s1_meta = load_stage1(s1_dir, own_modes * (not coarse_only) + tuple(overrides))
     if coarse_only:
         return LoadedRun(s1_config, s1_model, s1_vars, s1_meta)
     model = experiment.build_model(config)

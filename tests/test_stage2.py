@@ -154,3 +154,20 @@ def test_hard_negatives_only_in_training_and_masked(trained_run):
         assert float(a[k]) == pytest.approx(float(b2[k]))
     full = refiner.refiner_loss_terms(out, dict(moved, residual_weight=jnp.ones(4)), 5.0, 0.2)
     assert float(full["xy_loss"]) > float(a["xy_loss"])
+
+
+def test_refiner_run_chooses_its_candidates(trained_refiner):
+    """A refiner run's ``modes`` (its candidates) apply to the stage-1 sampler it loads; the
+    user's overrides win; ``--coarse`` keeps stage 1's own pick."""
+    run, _, _ = trained_refiner
+    mine = run.parent / "tiny_modes"  # same parent: the relative stage1_run still resolves
+    shutil.copytree(run, mine)
+    config = json.loads((mine / "config.json").read_text())
+    config["modes"].update(method="mean_shift", k=3)
+    (mine / "config.json").write_text(json.dumps(config))
+    stage1_modes = inference.load_run(str(mine), coarse_only=True).config.modes
+    assert (stage1_modes.method, stage1_modes.k) == ("top_k", 1)
+    loaded = inference.load_run(str(mine))
+    assert (loaded.config.modes.method, loaded.config.modes.k) == ("mean_shift", 3)
+    loaded = inference.load_run(str(mine), ("--config.modes.k=2",))
+    assert (loaded.config.modes.method, loaded.config.modes.k) == ("mean_shift", 2)
