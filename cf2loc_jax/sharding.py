@@ -78,7 +78,20 @@ def put_local_batch(batch: Any, mesh: Mesh, batch_size: int) -> Any:
 
 
 def put_replicated(tree: Any, mesh: Mesh) -> Any:
-    return jax.device_put(tree, replicated(mesh))
+    """Every leaf replicated over the mesh. In a multi-process run each process builds the global
+    array from its own host copy (``jax.make_array_from_process_local_data``): a ``device_put`` of
+    an array committed to one local device into a mesh spanning other processes' devices asks for
+    a cross-host transfer, which XLA:CPU refuses."""
+    sharding = replicated(mesh)
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+
+    def put(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return x if x.sharding.is_equivalent_to(sharding, x.ndim) else jax.device_put(x, sharding)
+        return jax.make_array_from_process_local_data(sharding, np.asarray(x))
+
+    return jax.tree.map(put, tree)
 
 
 def pad_rows(batch: dict, size: int) -> tuple[dict, int]:
