@@ -462,6 +462,31 @@ def _run_worker(args: list[str], settings: str, module: str = "cf2loc_jax.bench.
             return json.load(f)
 
 
+def worker_main(doc: str, quick_help: str, work: Callable[[argparse.Namespace], dict],
+                run: Callable[[bool], dict], argv: list[str] | None = None,
+                add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+                worker_choices: tuple[str, ...] | None = None,
+                is_worker: Callable[[argparse.Namespace], bool] = lambda a: bool(a.worker)) -> None:
+    """A benchmark module's ``main``: ``--quick`` prints ``run(quick)``'s JSON; the hidden worker
+    flags (what :func:`_run_worker` passes) write ``work(args)``'s JSON to ``--out``."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help=quick_help)
+    if worker_choices is None:
+        parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    else:
+        parser.add_argument("--worker", choices=worker_choices, help=argparse.SUPPRESS)
+    parser.add_argument("--settings", choices=SETTINGS, default="tuned", help=argparse.SUPPRESS)
+    parser.add_argument("--out", help=argparse.SUPPRESS)
+    if add_arguments is not None:
+        add_arguments(parser)
+    args = parser.parse_args(argv)
+    if is_worker(args):
+        with open(args.out, "w") as f:
+            json.dump(work(args), f)
+        return
+    print(json.dumps(run(args.quick), indent=2, sort_keys=True))
+
+
 def run(quick: bool = False) -> dict:
     """Stage-1 benchmark (module docstring): the timing worker and two memory workers with the
     tuned settings, plus (full) a timing worker with the default ones for comparison."""
@@ -491,20 +516,13 @@ def run(quick: bool = False) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer rounds, no 20-step sampler")
-    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--memory", choices=("official_size", "synthetic"), help=argparse.SUPPRESS)
-    parser.add_argument("--only-main", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--settings", choices=SETTINGS, default="tuned", help=argparse.SUPPRESS)
-    parser.add_argument("--out", help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
-    if args.worker or args.memory:
-        res = memory_worker(args.memory) if args.memory else worker(args.quick, args.settings, args.only_main)
-        with open(args.out, "w") as f:
-            json.dump(res, f)
-        return
-    print(json.dumps(run(args.quick), indent=2, sort_keys=True))
+    def add_arguments(parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--memory", choices=("official_size", "synthetic"), help=argparse.SUPPRESS)
+        parser.add_argument("--only-main", action="store_true", help=argparse.SUPPRESS)
+
+    worker_main(__doc__, "fewer rounds, no 20-step sampler",
+                lambda a: memory_worker(a.memory) if a.memory else worker(a.quick, a.settings, a.only_main),
+                run, argv, add_arguments, is_worker=lambda a: bool(a.worker or a.memory))
 
 
 if __name__ == "__main__":

@@ -36,10 +36,8 @@ Targets (issue 9): the official end to end at least 2.5x ours; ours at most 1.2x
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import functools
-import json
 import os
 import statistics
 import time
@@ -283,17 +281,7 @@ def run(quick: bool = False) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="3 rounds instead of 10")
-    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--settings", choices=bench1.SETTINGS, default="tuned", help=argparse.SUPPRESS)
-    parser.add_argument("--out", help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
-    if args.worker:
-        with open(args.out, "w") as f:
-            json.dump(worker(args.quick), f)
-        return
-    print(json.dumps(run(args.quick), indent=2, sort_keys=True))
+    bench1.worker_main(__doc__, "3 rounds instead of 10", lambda a: worker(a.quick), run, argv)
 
 
 if __name__ == "__main__":

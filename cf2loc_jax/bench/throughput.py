@@ -39,7 +39,6 @@ those inputs.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
@@ -203,21 +202,15 @@ def run(quick: bool = False) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="synthetic config, batches 1 and 2")
-    parser.add_argument("--worker", choices=SIDES, help=argparse.SUPPRESS)
-    parser.add_argument("--size", choices=SIZES, default="official", help=argparse.SUPPRESS)
-    parser.add_argument("--batch", type=int, default=1, help=argparse.SUPPRESS)
-    parser.add_argument("--repeats", type=int, default=QUICK_REPEATS, help=argparse.SUPPRESS)
-    parser.add_argument("--settings", choices=bench1.SETTINGS, default="tuned", help=argparse.SUPPRESS)
-    parser.add_argument("--out", help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
-    if args.worker:
-        fn = our_worker if args.worker == "ours" else official_worker
-        with open(args.out, "w") as f:
-            json.dump(fn(args.size, args.batch, args.repeats), f)
-        return
-    print(json.dumps(run(args.quick), indent=2, sort_keys=True))
+    def add_arguments(parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--size", choices=SIZES, default="official", help=argparse.SUPPRESS)
+        parser.add_argument("--batch", type=int, default=1, help=argparse.SUPPRESS)
+        parser.add_argument("--repeats", type=int, default=QUICK_REPEATS, help=argparse.SUPPRESS)
+
+    def work(a: argparse.Namespace) -> dict:
+        return (our_worker if a.worker == "ours" else official_worker)(a.size, a.batch, a.repeats)
+
+    bench1.worker_main(__doc__, "synthetic config, batches 1 and 2", work, run, argv, add_arguments, SIDES)
 
 
 if __name__ == "__main__":

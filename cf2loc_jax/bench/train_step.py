@@ -33,10 +33,8 @@ side (when available) runs its own architecture (ViT-S) on the same tiny batch.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import functools
-import json
 import os
 import statistics
 import time
@@ -285,17 +283,7 @@ def run(quick: bool = False) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="tiny ViT stage 1, batch 2")
-    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--settings", choices=bench1.SETTINGS, default="tuned", help=argparse.SUPPRESS)
-    parser.add_argument("--out", help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
-    if args.worker:
-        with open(args.out, "w") as f:
-            json.dump(worker(args.quick), f)
-        return
-    print(json.dumps(run(args.quick), indent=2, sort_keys=True))
+    bench1.worker_main(__doc__, "tiny ViT stage 1, batch 2", lambda a: worker(a.quick), run, argv)
 
 
 if __name__ == "__main__":
