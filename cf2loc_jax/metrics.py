@@ -88,7 +88,10 @@ def wilson_interval(percent: float, n: int, z: float = Z95) -> tuple[float, floa
     p = percent / 100.0
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return 100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half)
+    # At p = 0 (or 1) the bound is exactly 0 (100) %; the formula leaves float rounding there.
+    low = 0.0 if p <= 0.0 else max(0.0, centre - half)
+    high = 1.0 if p >= 1.0 else min(1.0, centre + half)
+    return 100.0 * low, 100.0 * high
 
 
 def table(rows: Mapping[str, Mapping[str, float]], op: str = "le", intervals: bool = True) -> str:

@@ -113,6 +113,7 @@ def test_wilson_interval_covers_the_truth_about_95_percent_of_the_time():
     assert 0.93 <= hits / 2000 <= 0.97
     lo, hi = metrics.wilson_interval(0.0, 20)
     assert lo == 0.0 and 10.0 < hi < 20.0  # stays in range at 0 %
+    assert metrics.wilson_interval(0.0, 640)[0] == 0.0 and metrics.wilson_interval(100.0, 640)[1] == 100.0
     # 160 photos: about +-6 points at 22 % (the quickstart's old test split).
     lo, hi = metrics.wilson_interval(21.9, 160)
     assert 5.0 < 21.9 - lo < 7.5 and 5.0 < hi - 21.9 < 7.5
