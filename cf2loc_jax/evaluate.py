@@ -22,6 +22,7 @@ process 0 writes them, in the dataset's order.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -40,7 +41,7 @@ from cf2loc_jax.data.config import DataConfig
 from cf2loc_jax.data.layouts import FrameDataset
 from cf2loc_jax.data.pipeline import stage1_loader, stage2_loader
 from cf2loc_jax.data.transforms import refiner_crop, refiner_source
-from cf2loc_jax.errors import ArgumentParser, cli
+from cf2loc_jax.errors import ArgumentParser, InputError, cli
 from cf2loc_jax.inference import SamplerConfig, load_run, query_keys, refine, stage1_localize
 from cf2loc_jax.refiner import DenseRefiner
 from cf2loc_jax.stage1 import Stage1Model
@@ -118,6 +119,24 @@ def _query_count(dataset: FrameDataset, frames: np.ndarray | None, max_queries: 
     return len(query_ids(dataset, frames, max_queries))
 
 
+def photos_from_other_scenes(dataset: FrameDataset, ids: np.ndarray) -> np.ndarray:
+    """The shuffled-photo control's photo for each query of ``ids``: the query's scenes taken in
+    order of first appearance, the ``j``-th query of a scene gets the photo of the ``j``-th query
+    (cyclically) of the next scene. Every query sees a photo of another house, with its own
+    floorplan and truth; what recall is left measures what the model knows without the photo."""
+    ids = np.asarray(ids, np.int64)
+    scene_of = np.array([dataset.locate(i)[0] for i in ids], np.int64)
+    order = list(dict.fromkeys(scene_of.tolist()))
+    if len(order) < 2:
+        raise InputError("the shuffled-photo control needs queries from at least two scenes", dataset.root)
+    members = {s: ids[scene_of == s] for s in order}
+    following = dict(zip(order, order[1:] + order[:1]))
+    rank = np.zeros(len(ids), np.int64)
+    for s in order:
+        rank[scene_of == s] = np.arange(len(members[s]))
+    return np.array([members[following[s]][r % len(members[following[s]])] for s, r in zip(scene_of, rank)], np.int64)
+
+
 def _padded_batches(loader, batch_size: int, total: int) -> Iterator[tuple[dict, dict, int]]:
     """``(batch, batch padded to batch_size, rows to keep)`` until ``total`` queries are done."""
     done = 0
@@ -132,10 +151,12 @@ def _padded_batches(loader, batch_size: int, total: int) -> Iterator[tuple[dict,
 
 def run_stage1(model, variables, config: ml_collections.ConfigDict, dataset: FrameDataset, mesh,
                batch_size: int, seed: int, max_queries: int = 0, progress: bool = True,
-               frames: np.ndarray | None = None, stage2: RefinerStage | None = None) -> Predictions:
+               frames: np.ndarray | None = None, stage2: RefinerStage | None = None,
+               photos: dict[int, int] | None = None) -> Predictions:
     """Localize every frame of ``dataset`` (or of ``frames``; at most the first ``max_queries``):
     stage 1 in one jitted function per batch, then (with ``stage2``) host crops and the jitted
-    refiner on the same image tokens."""
+    refiner on the same image tokens. ``photos`` (query id -> frame id) replaces each query's
+    photo by another frame's (the shuffled-photo control); floorplan and truth stay the query's."""
     n_dev = mesh.shape[sharding.DATA_AXIS]
     batch_size = int(math.ceil(batch_size / n_dev) * n_dev)
     data_cfg = dataclasses.replace(experiment.data_config(config), batch_size=batch_size)
@@ -148,8 +169,16 @@ def run_stage1(model, variables, config: ml_collections.ConfigDict, dataset: Fra
     out: dict[str, list] = {k: [] for k in keep}
     total = _query_count(dataset, frames, max_queries)
     bar = tqdm(total=total, desc=f"localize {dataset.split}", unit="query", dynamic_ncols=True, disable=not progress)
-    with stage1_loader(dataset, data_cfg, training=False, frames=frames) as loader:
+    photo_ids = None if photos is None else [photos[int(i)] for i in query_ids(dataset, frames, max_queries)]
+    with contextlib.ExitStack() as stack:
+        loader = stack.enter_context(stage1_loader(dataset, data_cfg, training=False, frames=frames))
+        photo_batches = None
+        if photo_ids is not None:
+            photo_batches = iter(stack.enter_context(stage1_loader(dataset, data_cfg, training=False, frames=photo_ids)))
         for batch, padded, n in _padded_batches(loader, batch_size, total):
+            if photo_batches is not None:
+                image = sharding.pad_rows({"image": next(photo_batches)["image"]}, batch_size)[0]["image"]
+                batch, padded = dict(batch, image=image[:len(batch["image"])]), dict(padded, image=image)
             keys = query_keys(seed, padded["frame_id"])
             dev = sharding.put_batch({**padded, "keys": keys}, mesh)
             t0 = time.perf_counter()
@@ -288,21 +317,26 @@ def write_outputs(out_dir: str, dataset: FrameDataset, p: Predictions, summary: 
 
 def evaluate(run_dir: str, split: str, out_dir: str | None = None, overrides: tuple[str, ...] = (),
              batch_size: int = 0, max_queries: int = 0, progress: bool = True, coarse: bool = False,
-             steps_sweep: tuple[int, ...] = ()) -> dict:
+             steps_sweep: tuple[int, ...] = (), shuffle_photos: bool = False) -> dict:
     """Evaluate the best checkpoint of ``run_dir`` (both stages for a refiner run, unless
     ``coarse``) on ``split``; returns the summary. ``steps_sweep`` re-runs the evaluation at
-    each of these DDIM step counts (``summary["steps_sweep"]``, :func:`figures.steps_sweep`)."""
+    each of these DDIM step counts (``summary["steps_sweep"]``, :func:`figures.steps_sweep`).
+    ``shuffle_photos``: the control of :func:`photos_from_other_scenes`."""
     run = load_run(run_dir, overrides, coarse_only=coarse)
     config = run.config
     mesh = sharding.make_mesh(config.train.num_devices or None)
     dataset = experiment.open_split(config, split, progress)
     stage2 = RefinerStage(run.refiner, run.refiner_vars, experiment.data_config(run.refiner_config)) if run.two_stage else None
+    ids = query_ids(dataset, None, max_queries or config.eval.max_queries)
+    photos = dict(zip(ids.tolist(), photos_from_other_scenes(dataset, ids).tolist())) if shuffle_photos else None
     preds = distributed.split_queries(
         lambda share, local, size: run_stage1(run.stage1, run.stage1_vars, config, dataset, local, size,
                                               config.eval.seed, progress=progress and distributed.is_primary(),
-                                              frames=share, stage2=stage2),
-        query_ids(dataset, None, max_queries or config.eval.max_queries), mesh, batch_size or config.eval.batch_size)
+                                              frames=share, stage2=stage2, photos=photos),
+        ids, mesh, batch_size or config.eval.batch_size)
     summary = summarize(dataset, preds, config.eval.seed)
+    if shuffle_photos:
+        summary["control"] = "shuffled_photos"
     summary.update(split=split, checkpoint_step=run.stage1_meta["step"], sample_steps=config.diffusion.sample_steps,
                    particles=config.diffusion.sample_particles, mode_method=config.modes.method,
                    candidates=config.modes.k)
@@ -315,8 +349,9 @@ def evaluate(run_dir: str, split: str, out_dir: str | None = None, overrides: tu
                                                      max_queries or config.eval.max_queries, progress)
     out_dir = out_dir or os.path.join(run_dir, f"eval_{split}")
     steps = f"step {run.stage1_meta['step']}" + (f" + refiner step {run.refiner_meta['step']}" if run.two_stage else "")
+    control = ", control: each photo from another house (--shuffle-photos)" if shuffle_photos else ""
     if distributed.is_primary():
-        write_outputs(out_dir, dataset, preds, summary, f"{config.dataset.layout} {split} split, {steps}")
+        write_outputs(out_dir, dataset, preds, summary, f"{config.dataset.layout} {split} split, {steps}{control}")
     return summary
 
 
@@ -342,6 +377,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--modes", choices=("top_k", "mean_shift"), help="mode selection (the refiner's candidates)")
     p.add_argument("--candidates", type=int, help="candidates per query for the refiner (default 1, official)")
     p.add_argument("--coarse", action="store_true", help="stage 1 only, even for a refiner run")
+    p.add_argument("--shuffle-photos", action="store_true",
+                   help="control: each query gets the photo of a query in another house (its own floorplan and "
+                        "truth); the recall left is what the model gets without the photo")
     p.add_argument("--no-progress", action="store_true")
     raymatch.add_arguments(p)
     figures.add_arguments(p)
@@ -360,6 +398,8 @@ def main(argv: list[str] | None = None) -> None:
         validate.output_dir(args.out or os.path.join(args.checkpoint, f"eval_{args.split}"), "--out")
     if args.steps_sweep and args.method != "cf2loc":
         p.error("--steps-sweep re-runs CF2Loc's DDIM sampler; it applies to --method cf2loc only")
+    if args.shuffle_photos and (args.method != "cf2loc" or args.steps_sweep):
+        p.error("--shuffle-photos applies to --method cf2loc without --steps-sweep")
     suffix = "" if args.method == "cf2loc" else f"_{args.method}"
     out_dir = args.out or (os.path.join(args.checkpoint, f"eval_{args.split}{suffix}") if args.checkpoint else None)
     figures.check_compare(args.compare, out_dir)
@@ -381,7 +421,7 @@ def main(argv: list[str] | None = None) -> None:
         p.error("--steps-sweep runs in one process (no --multihost)")
     distributed.initialize(args)
     summary = evaluate(args.checkpoint, args.split, out_dir, tuple(extra + rest), args.batch_size,
-                       args.max_queries, not args.no_progress, args.coarse, args.steps_sweep or ())
+                       args.max_queries, not args.no_progress, args.coarse, args.steps_sweep or (), args.shuffle_photos)
     if distributed.is_primary():
         print(results_markdown(summary, f"{args.split} split"))
         print(figures.write_figures(out_dir, args.compare, summary.get("steps_sweep")))

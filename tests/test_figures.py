@@ -150,6 +150,8 @@ def test_bad_figure_input_is_one_line_and_exit_2(trained_run, tiny_dataset, tmp_
               "--no-progress"]
     code, err = _main_exit([*oracle, "--out", str(tmp_path / "o"), "--steps-sweep", "1,2"], capsys)
     assert code == 2 and len(err) == 1 and "--steps-sweep" in err[0]
+    code, err = _main_exit([*oracle, "--out", str(tmp_path / "o"), "--shuffle-photos"], capsys)
+    assert code == 2 and len(err) == 1 and "--shuffle-photos" in err[0]
     # Curves on different queries are not compared; a damaged predictions.jsonl names its line.
     evaluate.main([*oracle, "--out", str(tmp_path / "all")])
     code, err = _main_exit([*oracle, "--out", str(tmp_path / "few"), "--max-queries", "2", "--compare",

@@ -171,3 +171,34 @@ def test_refiner_run_chooses_its_candidates(trained_refiner):
     assert (loaded.config.modes.method, loaded.config.modes.k) == ("mean_shift", 3)
     loaded = inference.load_run(str(mine), ("--config.modes.k=2",))
     assert (loaded.config.modes.method, loaded.config.modes.k) == ("mean_shift", 2)
+
+
+def test_shuffled_photo_control(trained_refiner, tmp_path):
+    """``evaluate --shuffle-photos``: every query sees a photo of another house (a permutation
+    when the houses have equal numbers of photos), with its own floorplan and truth."""
+    run = str(trained_refiner[0])
+    loaded = inference.load_run(run, coarse_only=True)
+    ds = experiment.open_split(loaded.config, "train", progress=False)
+    ids = np.arange(len(ds))
+    photos = evaluate.photos_from_other_scenes(ds, ids)
+    assert all(ds.locate(i)[0] != ds.locate(p)[0] for i, p in zip(ids, photos))
+    assert sorted(photos.tolist()) == ids.tolist()
+    # The photo loader stays aligned with the queries: the identity mapping changes nothing.
+    mesh = sharding.make_mesh(1)
+    same = evaluate.run_stage1(loaded.stage1, loaded.stage1_vars, loaded.config, ds, mesh, 4, 0, progress=False,
+                               photos={int(i): int(i) for i in ids})
+    ref = evaluate.run_stage1(loaded.stage1, loaded.stage1_vars, loaded.config, ds, mesh, 4, 0, progress=False)
+    np.testing.assert_array_equal(same.particles, ref.particles)
+    real = evaluate.evaluate(run, "train", str(tmp_path / "real"), progress=False)
+    shuffled = evaluate.evaluate(run, "train", str(tmp_path / "shuf"), progress=False, shuffle_photos=True)
+    assert shuffled["control"] == "shuffled_photos" and "control" not in real
+    a, b = (evaluate_records(tmp_path / d) for d in ("real", "shuf"))
+    assert [r["true_px"] for r in a] == [r["true_px"] for r in b]
+    assert any(r["coarse_px"] != s["coarse_px"] for r, s in zip(a, b))  # the photo reaches stage 1
+    assert "another house" in (tmp_path / "shuf" / "results.md").read_text()
+    with pytest.raises(InputError, match="at least two scenes"):
+        evaluate.evaluate(run, "test", str(tmp_path / "one"), progress=False, shuffle_photos=True)
+
+
+def evaluate_records(out) -> list[dict]:
+    return [json.loads(line) for line in (out / "predictions.jsonl").read_text().splitlines()]
