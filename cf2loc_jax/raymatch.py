@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import hashlib
 import json
 import math
 import os
@@ -54,7 +55,7 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
-from cf2loc_jax import metrics, rays
+from cf2loc_jax import metrics, rays, validate
 from cf2loc_jax.data.layouts import FrameDataset
 from cf2loc_jax.errors import InputError
 
@@ -203,6 +204,7 @@ class LookupTable:
     ranges: np.ndarray
     grid: Grid
     build_s: float
+    from_cache: bool = False
 
 
 def build_table(gray: np.ndarray, resolution: float, cfg: RayMatchConfig, name: str = "map",
@@ -224,6 +226,38 @@ def build_table(gray: np.ndarray, resolution: float, cfg: RayMatchConfig, name: 
         ranges = rays.cast_rays(occ, np.stack([x, y], -1), thetas[orn], max_px)
         out[flat] = np.minimum(ranges * resolution, cfg.max_range_m)
     return LookupTable(out.reshape(grid.rows, grid.cols, n_orn), grid, time.perf_counter() - t0)
+
+
+def table_key(gray: np.ndarray, resolution: float, cfg: RayMatchConfig, grid: Grid) -> str:
+    """What a table depends on: the map's wall pixels, its resolution, the grid and the range cap."""
+    occ = np.ascontiguousarray(np.asarray(gray) != 255)
+    h = hashlib.sha1(occ.tobytes())
+    h.update(repr((occ.shape, float(resolution), dataclasses.astuple(grid), float(cfg.max_range_m))).encode())
+    return h.hexdigest()
+
+
+def cached_table(gray: np.ndarray, resolution: float, cfg: RayMatchConfig, name: str, grid: Grid,
+                 cache_dir: str | None) -> LookupTable:
+    """:func:`build_table`, or the table a previous evaluation left in ``cache_dir`` for the same
+    map and settings (``evaluate --raymatch-cache``: the oracle and the learned ray matching share
+    their tables). Written atomically; an unreadable or mismatching file is rebuilt."""
+    if not cache_dir:
+        return build_table(gray, resolution, cfg, name, grid)
+    path = os.path.join(cache_dir, f"{table_key(gray, resolution, cfg, grid)}.npz")
+    shape = (grid.rows, grid.cols, grid.orientations)
+    try:
+        with np.load(path) as f:
+            ranges, build_s = f["ranges"], float(f["build_s"])
+        if ranges.shape == shape and ranges.dtype == np.float32:
+            return LookupTable(ranges, grid, build_s, from_cache=True)
+    except (OSError, KeyError, ValueError):
+        pass
+    table = build_table(gray, resolution, cfg, name, grid)
+    os.makedirs(cache_dir, exist_ok=True)
+    tmp = f"{path}.{os.getpid()}.tmp.npz"
+    np.savez(tmp, ranges=table.ranges, build_s=np.float64(table.build_s))
+    os.replace(tmp, path)
+    return table
 
 
 # --------------------------------------------------------------------------- matching
@@ -310,15 +344,17 @@ class RayMatchResult:
     true: np.ndarray  # [N, 3] px
     resolution: np.ndarray  # [N]
     loglik: np.ndarray  # [N]
-    build_s: list[float]  # per map
+    build_s: list[float]  # per map (a cached table: its build time when it was built)
     table_cells: list[int]  # rows * cols per map
     timing: MatchTiming
+    from_cache: int = 0  # maps whose table was read from --raymatch-cache
 
 
 def localize_split(dataset: FrameDataset, frame_ids: np.ndarray, depth: np.ndarray, cfg: RayMatchConfig,
-                   progress: bool = True) -> RayMatchResult:
+                   progress: bool = True, cache_dir: str | None = None) -> RayMatchResult:
     """Ray-match frames ``frame_ids`` of ``dataset`` given their depth rows ``[N, D]`` (file order):
-    one lookup table per scene, built once; every memory check runs before the first build."""
+    one lookup table per scene, built once (or read from ``cache_dir``, :func:`cached_table`);
+    every memory check runs before the first build."""
     frame_ids = np.asarray(frame_ids, np.int64)
     chex.assert_shape(depth, (len(frame_ids), None))
     scene_of = np.array([dataset.locate(int(i))[0] for i in frame_ids], np.int64)
@@ -330,16 +366,17 @@ def localize_split(dataset: FrameDataset, frame_ids: np.ndarray, depth: np.ndarr
         check_memory(grids[s], cfg, sc.map_path)
     pose = np.zeros((len(frame_ids), 3))
     loglik = np.zeros(len(frame_ids))
-    build_s, cells, timing = [], [], MatchTiming()
+    build_s, cells, timing, from_cache = [], [], MatchTiming(), 0
     for s in tqdm(scenes, desc=f"ray matching {dataset.split}", unit="map", disable=not progress, dynamic_ncols=True):
         sc = dataset.scenes[s]
-        table = build_table(dataset.maps(s, "gray"), sc.resolution, cfg, sc.map_path, grids[s])
+        table = cached_table(dataset.maps(s, "gray"), sc.resolution, cfg, sc.map_path, grids[s], cache_dir)
         build_s.append(table.build_s), cells.append(table.grid.rows * table.grid.cols)
+        from_cache += table.from_cache
         sel = np.nonzero(scene_of == s)[0]
         pose[sel], loglik[sel] = localize_rays(table, depth_to_rays(depth[sel], cfg, sc.layout.ray_sign), cfg, timing)
     true = np.stack([dataset.pose(int(i)) for i in frame_ids])
     res = np.array([dataset.scenes[s].resolution for s in scene_of])
-    return RayMatchResult(frame_ids, pose, true, res, loglik, build_s, cells, timing)
+    return RayMatchResult(frame_ids, pose, true, res, loglik, build_s, cells, timing, from_cache)
 
 
 def oracle_depth(dataset: FrameDataset, frame_ids: np.ndarray) -> np.ndarray:
@@ -409,7 +446,8 @@ def summarize(dataset: FrameDataset, result: RayMatchResult, cfg: RayMatchConfig
     t = result.timing
     timing = {"maps": len(result.build_s), "build_s_per_map": float(np.mean(result.build_s)),
               "build_s_max": float(np.max(result.build_s)), "cells_per_map": float(np.mean(result.table_cells)),
-              "match_ms_per_query": 1e3 * t.match_s / max(t.queries, 1), "compile_s": t.compile_s}
+              "match_ms_per_query": 1e3 * t.match_s / max(t.queries, 1), "compile_s": t.compile_s,
+              "maps_from_cache": result.from_cache}
     if depth_s is not None:
         timing["depth_ms_per_query"] = 1e3 * depth_s / max(len(result.frame_ids), 1)
     settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("query_chunk", "cast_chunk")}
@@ -424,6 +462,8 @@ def results_markdown(summary: dict, title: str, method: str) -> str:
            else "Ray matching, depth40 from the depth head")
     rows = {row: r}
     depth = (f" Depth head: {t['depth_ms_per_query']:.2f} ms per query." if "depth_ms_per_query" in t else "")
+    cached = (f" {t['maps_from_cache']} of the {t['maps']} tables were read from the cache (their build times are "
+              f"those of the first build)." if t.get("maps_from_cache") else "")
     lines = [f"# {title}", "", "Official convention (error <= threshold), %:", "", metrics.table(rows, "le"), "",
              "F3Loc / SemRayLoc convention (error < threshold), %:", "", metrics.table(rows, "lt"), "",
              f"Chance level (uniform random pose in free space): {summary['chance']['recall_le_1m']:.1f}% at 1 m, "
@@ -434,7 +474,7 @@ def results_markdown(summary: dict, title: str, method: str) -> str:
              f"rays {s['ray_step_deg']:g}° apart, ranges truncated at {s['max_range_m']:g} m, likelihood "
              f"exp(-L1 / {s['likelihood_scale']:g}). Built in {t['build_s_per_map']:.2f} s per map on average "
              f"(max {t['build_s_max']:.2f} s, {t['maps']} maps, {t['cells_per_map']:.0f} cells per map); matching "
-             f"{t['match_ms_per_query']:.2f} ms per query (compilation {t['compile_s']:.1f} s, not counted).{depth}", ""]
+             f"{t['match_ms_per_query']:.2f} ms per query (compilation {t['compile_s']:.1f} s, not counted).{depth}{cached}", ""]
     return "\n".join(lines)
 
 
@@ -473,6 +513,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="lookup-table headings, a multiple of 36 (F3Loc 36)")
     g.add_argument("--raymatch-memory-gib", type=float, default=DEFAULT_MEMORY_LIMIT_GIB,
                    help="refuse lookup tables (plus one query's volume) larger than this")
+    g.add_argument("--raymatch-cache", metavar="DIR",
+                   help="keep the lookup tables in DIR and reuse them (same map and settings)")
 
 
 def evaluate_cli(args: argparse.Namespace, overrides: tuple[str, ...],
@@ -483,6 +525,8 @@ def evaluate_cli(args: argparse.Namespace, overrides: tuple[str, ...],
 
     cfg = RayMatchConfig(grid_step_m=args.grid_step, orientations=args.orientations,
                          memory_limit_gib=args.raymatch_memory_gib)
+    if args.raymatch_cache:
+        validate.output_dir(args.raymatch_cache, "--raymatch-cache")
     model = variables = None
     if args.method == METHOD_LEARNED:
         if not args.checkpoint:
@@ -508,7 +552,7 @@ def evaluate_cli(args: argparse.Namespace, overrides: tuple[str, ...],
     else:
         depth, depth_s = predicted_depth(args.checkpoint, config, model, variables, dataset, frame_ids,
                                          args.batch_size or config.eval.batch_size, progress)
-    result = localize_split(dataset, frame_ids, depth, cfg, progress)
+    result = localize_split(dataset, frame_ids, depth, cfg, progress, args.raymatch_cache)
     summary = summarize(dataset, result, cfg, config.eval.seed, depth_s)
     summary.update(split=args.split, method=args.method)
     title = f"{config.dataset.layout} {args.split} split, {args.method}"

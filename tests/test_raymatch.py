@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -181,6 +182,35 @@ def test_oracle_cli_writes_predictions_summary_and_timings(tiny_dataset, tmp_pat
     assert s["settings"]["orientations"] == 36 and 0 < s["chance"]["recall_le_1m"] < 100
     # With true rays, the oracle beats chance on the tiny test house.
     assert s["raymatch"]["recall_le_1m"] > s["chance"]["recall_le_1m"]
+    # --raymatch-cache: a second evaluation reads every table and localizes the same.
+    cache = tmp_path / "tables"
+    for name in ("first", "second"):
+        evaluate.main(["--method", "raymatch_oracle", "--root", str(tiny_dataset), "--layout", "s3d", "--split", "test",
+                       "--out", str(tmp_path / name), "--no-progress", "--raymatch-cache", str(cache)])
+    first, second = (json.loads((tmp_path / n / "summary.json").read_text()) for n in ("first", "second"))
+    assert first["timing"]["maps_from_cache"] == 0 and second["timing"]["maps_from_cache"] == len(test_scenes)
+    assert first["raymatch"] == second["raymatch"] == s["raymatch"]
+    assert "read from the cache" in (tmp_path / "second" / "results.md").read_text()
+
+
+def test_table_cache_returns_the_built_table_and_keys_on_the_map(tmp_path):
+    gray, cfg = asymmetric_room(), raymatch.RayMatchConfig()
+    grid = raymatch.table_grid(gray, RES, cfg)
+    built = raymatch.cached_table(gray, RES, cfg, "room", grid, str(tmp_path))
+    again = raymatch.cached_table(gray, RES, cfg, "room", grid, str(tmp_path))
+    assert not built.from_cache and again.from_cache and again.build_s == built.build_s
+    np.testing.assert_array_equal(again.ranges, built.ranges)
+    moved = gray.copy()
+    moved[130:150, 60:85], moved[130:150, 90:115] = 255, 0  # the pillar elsewhere: another table
+    assert raymatch.table_key(moved, RES, cfg, grid) != raymatch.table_key(gray, RES, cfg, grid)
+    assert raymatch.table_key(gray, RES, dataclasses.replace(cfg, max_range_m=5.0), grid) != \
+        raymatch.table_key(gray, RES, cfg, grid)
+    (path,) = tmp_path.glob("*.npz")
+    path.write_bytes(b"damaged")  # rebuilt (and rewritten), not an error
+    rebuilt = raymatch.cached_table(gray, RES, cfg, "room", grid, str(tmp_path))
+    assert not rebuilt.from_cache
+    np.testing.assert_array_equal(rebuilt.ranges, built.ranges)
+    assert raymatch.cached_table(gray, RES, cfg, "room", grid, str(tmp_path)).from_cache
 
 
 def test_learned_cli_uses_the_depth_head_and_refuses_runs_without_one(tiny_dataset, tmp_path, capsys):
@@ -224,6 +254,10 @@ def test_bad_input_is_one_line_and_exit_2(tiny_dataset, tmp_path, capsys):
     code, err = _main_exit(["--method", "raymatch_oracle", "--root", root, "--out", str(tmp_path / "o"),
                             "--orientations", "50"], capsys)
     assert code == 2 and len(err) == 1 and "multiple of 36" in err[0]
+    (tmp_path / "a_file").write_text("")
+    code, err = _main_exit(["--method", "raymatch_oracle", "--root", root, "--out", str(tmp_path / "o"),
+                            "--raymatch-cache", str(tmp_path / "a_file")], capsys)
+    assert code == 2 and len(err) == 1 and "--raymatch-cache" in err[0] and "not a folder" in err[0]
     # A dataset without depth40: the oracle has nothing to match.
     broken = tmp_path / "no_depth"
     shutil.copytree(tiny_dataset, broken)
