@@ -167,9 +167,10 @@ def run_stage1(model, variables, config: ml_collections.ConfigDict, dataset: Fra
         fine_vars = sharding.put_replicated(stage2.variables, mesh)
     keep = [f.name for f in dataclasses.fields(Predictions) if stage2 is not None or f.default is dataclasses.MISSING]
     out: dict[str, list] = {k: [] for k in keep}
-    total = _query_count(dataset, frames, max_queries)
+    ids = query_ids(dataset, frames, max_queries)
+    total = len(ids)
     bar = tqdm(total=total, desc=f"localize {dataset.split}", unit="query", dynamic_ncols=True, disable=not progress)
-    photo_ids = None if photos is None else [photos[int(i)] for i in query_ids(dataset, frames, max_queries)]
+    photo_ids = None if photos is None else [photos[int(i)] for i in ids]
     with contextlib.ExitStack() as stack:
         loader = stack.enter_context(stage1_loader(dataset, data_cfg, training=False, frames=frames))
         photo_batches = None
