@@ -46,6 +46,7 @@ import json
 import math
 import os
 import time
+import zipfile
 from typing import Any, Callable
 
 import chex
@@ -250,7 +251,7 @@ def cached_table(gray: np.ndarray, resolution: float, cfg: RayMatchConfig, name:
             ranges, build_s = f["ranges"], float(f["build_s"])
         if ranges.shape == shape and ranges.dtype == np.float32:
             return LookupTable(ranges, grid, build_s, from_cache=True)
-    except (OSError, KeyError, ValueError):
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # a damaged file: rebuild it
         pass
     table = build_table(gray, resolution, cfg, name, grid)
     os.makedirs(cache_dir, exist_ok=True)

@@ -211,6 +211,9 @@ def test_table_cache_returns_the_built_table_and_keys_on_the_map(tmp_path):
     assert not rebuilt.from_cache
     np.testing.assert_array_equal(rebuilt.ranges, built.ranges)
     assert raymatch.cached_table(gray, RES, cfg, "room", grid, str(tmp_path)).from_cache
+    whole = path.read_bytes()
+    path.write_bytes(whole[:len(whole) // 2])  # a truncated archive (e.g. a half-copied cache) is rebuilt too
+    assert not raymatch.cached_table(gray, RES, cfg, "room", grid, str(tmp_path)).from_cache
 
 
 def test_learned_cli_uses_the_depth_head_and_refuses_runs_without_one(tiny_dataset, tmp_path, capsys):
