@@ -277,6 +277,9 @@ def summarize(dataset: FrameDataset, p: Predictions, seed: int = 0) -> dict[str,
             oxy = np.where(p.mode_valid, oxy, np.inf)
             refined[f"best_of_{k}_le_1m"] = 100.0 * float(np.mean(np.min(oxy, -1) <= 1.0))
             refined[f"best_of_{k}_le_0.5m"] = 100.0 * float(np.mean(np.min(oxy, -1) <= 0.5))
+            refined[f"best_of_{k}_le_1m_30deg"] = 100.0 * float(np.mean(np.any((oxy <= 1.0) & (oth <= 30.0), -1)))
+            auc = metrics.score_auc(oxy, oth, p.score, p.mode_valid)
+            refined.update({} if auc is None else {"score_auc": auc})
         out["refined"] = refined
     return out
 
@@ -298,8 +301,12 @@ def results_markdown(summary: dict, title: str) -> str:
                      f"mean {r['mean_xy_m']:.2f} m / {r['mean_theta_deg']:.1f}°; "
                      f"{r['latency_ms']:.1f} ms per query (median share of a batch).")
     lines += ["", f"Best-of-{n} particle oracle at 1 m: {s1[f'best_of_{n}_le_1m']:.1f}%."]
-    lines += [f"Best of the {k.split('_')[2]} refined candidates at {k.split('_')[-1]}: {v:.1f}%."
-              for k, v in summary.get("refined", {}).items() if k.startswith("best_of_")]
+    refined = summary.get("refined", {})
+    lines += [f"Best of the {k.split('_')[2]} refined candidates at {' + '.join(k.split('_')[4:])}: {v:.1f}%."
+              for k, v in refined.items() if k.startswith("best_of_")]
+    if "score_auc" in refined:
+        lines.append(f"Refiner score within a query: a candidate within 1 m + 30° outscores a wrong one with "
+                     f"probability {refined['score_auc']:.2f} (0.5: the score does not tell them apart).")
     return "\n".join(lines + [""])
 
 

@@ -63,6 +63,23 @@ def oracle_recalls(particles_px: np.ndarray, true_px: np.ndarray, resolution) ->
     return out
 
 
+def score_auc(xy_err: np.ndarray, th_err: np.ndarray, score: np.ndarray, valid: np.ndarray) -> float | None:
+    """How well a candidate score ranks within each query: over queries whose valid candidates
+    (``[N, K]`` errors, scores, validity) include both right ones (within 1 m + 30 deg) and wrong
+    ones, the mean probability that a right one outscores a wrong one (ties count half). 0.5: the
+    score does not know which is right; 1: it always ranks a right candidate first. None when
+    no query has both."""
+    d, a = JOINT_THRESHOLD
+    right = (xy_err <= d) & (th_err <= a) & valid
+    wrong = ~right & valid
+    per_query = []
+    for s, r, w in zip(score, right, wrong):
+        if r.any() and w.any():
+            diff = s[r][:, None] - s[w][None, :]
+            per_query.append(np.mean(diff > 0) + 0.5 * np.mean(diff == 0))
+    return float(np.mean(per_query)) if per_query else None
+
+
 def summary(xy_err: np.ndarray, th_err: np.ndarray) -> dict[str, float]:
     """Recalls plus mean/median errors, as the official evaluation prints."""
     out = recalls(xy_err, th_err)

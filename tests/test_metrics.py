@@ -4,6 +4,7 @@ import math
 import os
 
 import numpy as np
+import pytest
 
 from cf2loc_jax import metrics
 
@@ -117,3 +118,23 @@ def test_wilson_interval_covers_the_truth_about_95_percent_of_the_time():
     # 160 photos: about +-6 points at 22 % (the quickstart's old test split).
     lo, hi = metrics.wilson_interval(21.9, 160)
     assert 5.0 < 21.9 - lo < 7.5 and 5.0 < hi - 21.9 < 7.5
+
+
+def test_score_auc_ranks_right_candidates_within_queries():
+    """1 when every right candidate (1 m + 30 deg) outscores the wrong ones of its query, 0 when
+    reversed, 0.5 for a constant score; invalid candidates and queries without both kinds are left out."""
+    xy = np.array([[0.2, 3.0, 0.5, 4.0], [5.0, 5.0, 5.0, 0.1], [0.1, 0.1, 0.1, 0.1]])
+    th = np.array([[5.0, 5.0, 90.0, 5.0], [5.0, 5.0, 5.0, 5.0], [1.0, 1.0, 1.0, 1.0]])
+    valid = np.ones(xy.shape, bool)
+    right_first = np.array([[2.0, 1.0, 0.0, 0.5], [0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 0.0]])
+    assert metrics.score_auc(xy, th, right_first, valid) == 1.0
+    assert metrics.score_auc(xy, th, -right_first, valid) == 0.0
+    assert metrics.score_auc(xy, th, np.zeros_like(xy), valid) == 0.5
+    # query 0: candidate 2 is near but 90 deg off, so it is wrong; hiding the others leaves it alone
+    mixed = right_first.copy()
+    mixed[0, 2] = 3.0  # a wrong candidate now beats the right one in query 0
+    assert metrics.score_auc(xy, th, mixed, valid) == pytest.approx(0.5 * (2 / 3 + 1.0))
+    only_right = valid.copy()
+    only_right[0, 1:] = False
+    assert metrics.score_auc(xy, th, mixed, only_right) == 1.0  # query 0 no longer counts
+    assert metrics.score_auc(xy[2:], th[2:], right_first[2:], valid[2:]) is None
