@@ -1,7 +1,7 @@
 """The embedded default: CPU-sized stage 1 on the synthetic world (what bin/quickstart trains).
 
 Same architecture family as the official model, scaled to a 2-core CPU and a quickstart within 20 minutes
-(1800 steps: ~10 min on the slower of our 2-core machines, an AMD EPYC; ~5 min on the Intel Xeon).
+(1500 steps: ~9 min on the slower of our 2-core machines, an AMD EPYC; ~4.5 min on the Intel Xeon).
 Deviations from configs/s3d.py (each a config field, see README "Deviations"):
 
 - image backbone: a small trainable CNN instead of the frozen DA-V2 ViT-S (no pretrained weights
@@ -45,7 +45,7 @@ def get_config():
     c.optim.warmup_steps = 100
 
     c.train.epochs = 30
-    c.train.max_steps = 1800
+    c.train.max_steps = 1500
     c.train.log_every_steps = 25
     c.train.eval_every_steps = 500
     c.train.val_batch_size = 16
