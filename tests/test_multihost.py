@@ -121,6 +121,28 @@ def _without_latency(records: list[dict]) -> list[dict]:
     return [{k: v for k, v in r.items() if not k.endswith("_ms")} for r in records]
 
 
+def _leaves(tree, path=()):
+    """``(path, value)`` of every number or string in nested dicts and lists."""
+    if isinstance(tree, dict):
+        return [leaf for k in sorted(tree) for leaf in _leaves(tree[k], path + (k,))]
+    if isinstance(tree, list):
+        return [leaf for i, v in enumerate(tree) for leaf in _leaves(v, path + (i,))]
+    return [(path, tree)]
+
+
+def assert_same_results(got, want) -> None:
+    """The same fields, the same strings and integers, floats equal up to float32 rounding: the
+    XLA:CPU programs of one process with two devices and of two processes round alike on some CPUs
+    (bitwise equal on the Intel machine) and not on others (2e-5 px on an AMD EPYC)."""
+    got, want = _leaves(got), _leaves(want)
+    assert [p for p, _ in got] == [p for p, _ in want]
+    for (path, g), (_, w) in zip(got, want):
+        if isinstance(w, float) or isinstance(g, float):
+            assert g == pytest.approx(w, rel=1e-5, abs=1e-3), path
+        else:
+            assert g == w, path
+
+
 def _predictions(out: Path) -> list[dict]:
     return [json.loads(line) for line in (out / "predictions.jsonl").read_text().splitlines()]
 
@@ -128,8 +150,8 @@ def _predictions(out: Path) -> list[dict]:
 def test_two_process_evaluate_writes_the_predictions_of_one_process(two_process_run):
     run, tmp = two_process_run["multi"], two_process_run["tmp"]
     # One process with two devices: every device runs the rows it runs in the two-process
-    # evaluation (the batch size is global), so the predictions are bitwise equal. (With one
-    # device, four rows a batch instead of two, they differ by float32 rounding: 2e-5 px measured.)
+    # evaluation (the batch size is global), so the predictions agree to float32 rounding (a wrong
+    # share of the queries would move poses by pixels, not 1e-5 px).
     one = subprocess.run(_evaluate_command(run, tmp / "eval_one"), env=_env(PROCESSES), cwd=ROOT,
                          capture_output=True, text=True, timeout=TIMEOUT_S)
     assert one.returncode == 0, one.stderr[-3000:]
@@ -138,10 +160,11 @@ def test_two_process_evaluate_writes_the_predictions_of_one_process(two_process_
     assert "Official convention" in results[0][1] and "Official convention" not in results[1][1]  # process 0 reports
     want, got = _predictions(tmp / "eval_one"), _predictions(tmp / "eval_two")
     assert [r["frame_id"] for r in got] == list(range(EVAL_QUERIES))  # all queries, in the dataset's order
-    assert _without_latency(got) == _without_latency(want)
+    assert_same_results(_without_latency(got), _without_latency(want))
     summaries = [json.loads((tmp / d / "summary.json").read_text()) for d in ("eval_one", "eval_two")]
     first, second = _without_latency([s["stage1"] for s in summaries])
-    assert first == second and summaries[0]["chance"] == summaries[1]["chance"]
+    assert_same_results(first, second)
+    assert summaries[0]["chance"] == summaries[1]["chance"]
 
 
 @pytest.mark.parametrize("queries", [0, 1, 2, 6, 7, 8])
