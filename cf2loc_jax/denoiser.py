@@ -192,7 +192,9 @@ class PoseMapCrossAttention(nn.Module):
         if self.relative_bias_on:
             rel = self.relative.features(state, coords, wh, map_res, axis=1)  # [B, 4, P, N]
             bias = self.relative_bias(rel)  # [B, H, P, N]
-        probs = self.attn_dropout(attention_weights(q, key, bias), deterministic=not train)
+        probs = attention_weights(q, key, bias)
+        self.sow("intermediates", "attention", probs)  # kept only when asked for (cf2loc_jax.diagnose)
+        probs = self.attn_dropout(probs, deterministic=not train)
         return self.output(merge_heads(jnp.matmul(probs, value)))
 
 

@@ -254,6 +254,7 @@ class MultiheadAttention(nn.Module):
         k, v = kv[..., :d], kv[..., d:]
         q, k, v = (split_heads(t, self.num_heads) for t in (q, k, v))
         probs = attention_weights(q, k)
+        self.sow("intermediates", "attention", probs)  # kept only when asked for (cf2loc_jax.diagnose)
         if self.dropout > 0.0:
             probs = nn.Dropout(self.dropout)(probs, deterministic=not train)
         out = merge_heads(jnp.matmul(probs, v))
