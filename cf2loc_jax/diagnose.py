@@ -13,7 +13,8 @@ puts 8 noised copies of each query's true pose at diffusion step ``t`` and measu
   the gap is what the photo tells the denoiser at that noise level.
 
 The recall-level control is ``evaluate --shuffle-photos``; this looks inside. Writes
-``OUT/diagnose.md`` and ``OUT/summary.json`` (default ``RUN/diagnose_SPLIT``).
+``OUT/diagnose.md``, ``OUT/summary.json`` and ``OUT/attention.png`` (the first queries' floorplans with
+where the particles at the true pose look; default ``RUN/diagnose_SPLIT``).
 """
 
 from __future__ import annotations
@@ -24,15 +25,17 @@ import json
 import os
 from typing import Any, Sequence
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
-from cf2loc_jax import diffusion, geometry, runtime, validate
+from cf2loc_jax import diffusion, geometry, plots, runtime, validate, viz
 from cf2loc_jax.errors import ArgumentParser, InputError, cli
 
 DEFAULT_T = (20, 200, 600)
+PICTURE_QUERIES = 3  # rows of attention.png
 COPIES = 8  # noised copies of the true pose per query (the training objective's particle count)
 
 
@@ -93,8 +96,10 @@ class _Sums:
 
 
 def batch_statistics(probe, variables, batch: dict, other_image: np.ndarray, t: int, key: jax.Array,
-                     schedule: diffusion.Schedule, sums: _Sums) -> None:
-    """Add one batch's statistics at step ``t`` to ``sums`` (own photo vs ``other_image``)."""
+                     schedule: diffusion.Schedule, sums: _Sums) -> dict[str, np.ndarray]:
+    """Add one batch's statistics at step ``t`` to ``sums`` (own photo vs ``other_image``); returns
+    each denoiser block's attention over the map tokens, averaged over heads and copies
+    (``[B, N]``), and the token coordinates (``coords [N, 2]``), for the picture."""
     x0 = np.asarray(geometry.pose_to_state(batch["pose"], batch["wh"]))[:, None].repeat(COPIES, 1)
     noise = jax.random.normal(key, x0.shape)
     steps = jnp.full(x0.shape[:2], t, jnp.int32)
@@ -108,10 +113,12 @@ def batch_statistics(probe, variables, batch: dict, other_image: np.ndarray, t: 
     sums.add("eps_mse_other_photo", (np.asarray(eps_other) - noise) ** 2)
     sums.add("noise_sigma_m", np.sqrt(1 - float(schedule.alphas_cumprod[t]))
              * np.asarray(batch["wh"], np.float64).mean(1) * 0.5 * np.asarray(batch["resolution"]))
+    picture = {"coords": np.asarray(coords)}
     for name in sorted(own):
         p, q = own[name], other[name]
         if name.startswith("denoiser/"):
             label = "pose_map/" + name.split("/")[1]
+            picture[name.split("/")[1]] = p.mean((1, 2))
             dist = token_distance_m(np.asarray(x_t), coords, batch["wh"], batch["resolution"])  # [B, P, N]
             sums.add(label + "/attended_m", np.sum(p * dist[:, None], -1))
             sums.add(label + "/uniform_m", dist.mean(-1))
@@ -121,12 +128,39 @@ def batch_statistics(probe, variables, batch: dict, other_image: np.ndarray, t: 
             continue
         sums.add(label + "/entropy", entropy_ratio(p))
         sums.add(label + "/photo_tv", total_variation(p, q))
+    return picture
+
+
+def attention_panels(dataset, batch: dict, seen: dict[str, np.ndarray], count: int) -> list[np.ndarray]:
+    """One picture row per query (at most ``count``): its floorplan with the true pose (green) and,
+    per denoiser block, where the particles at the true pose look (red, darker = more attention;
+    one cell per map token, scaled to the largest weight of the row)."""
+    coords = seen["coords"]
+    cols, rows = len(np.unique(coords[:, 0])), len(np.unique(coords[:, 1]))
+    blocks = sorted(k for k in seen if k != "coords")
+    out = []
+    for i in range(min(count, len(batch["frame_id"]))):
+        scene = dataset.locate(int(batch["frame_id"][i]))[0]
+        base = viz.draw_localization(dataset.maps(scene, "gray"), dataset.scenes[scene].resolution,
+                                     true_pose=np.asarray(batch["pose"][i]), max_side=300)
+        row = []
+        peak = max(float(seen[b][i].max()) for b in blocks)
+        for b in blocks:
+            heat = cv2.resize((seen[b][i] / peak).reshape(rows, cols).astype(np.float32),
+                              (base.shape[1], base.shape[0]), interpolation=cv2.INTER_NEAREST)[..., None]
+            red = np.array(viz.PRED, np.float32)
+            panel = (base * (1 - 0.6 * heat) + red * 0.6 * heat).astype(np.uint8)
+            plots.text(panel, f"{b}, query {int(batch['frame_id'][i])}", 4, 14)
+            row += [panel, np.full((panel.shape[0], 4, 3), 255, np.uint8)]
+        out += [np.concatenate(row[:-1], axis=1), np.full((4, sum(r.shape[1] for r in row[:-1]), 3), 255, np.uint8)]
+    return out
 
 
 def diagnose(run_dir: str, split: str, num_queries: int, steps: Sequence[int], seed: int = 0,
-             overrides: tuple[str, ...] = (), progress: bool = True) -> dict:
+             overrides: tuple[str, ...] = (), progress: bool = True) -> tuple[dict, np.ndarray]:
     """The statistics of :mod:`cf2loc_jax.diagnose` for ``num_queries`` queries spread evenly over
-    ``split`` (each paired with a photo of another house)."""
+    ``split`` (each paired with a photo of another house), and the picture of the first queries'
+    attention (RGB)."""
     from tqdm import tqdm
 
     from cf2loc_jax import experiment
@@ -146,6 +180,8 @@ def diagnose(run_dir: str, split: str, num_queries: int, steps: Sequence[int], s
         raise InputError(f"--t {max(steps)} is beyond the model's {schedule.num_steps} diffusion steps", run_dir)
     probe = probe_fn(model)
     sums = {t: _Sums() for t in steps}
+    shown_t = steps[len(steps) // 2]  # the middle noise level
+    panels: list[np.ndarray] = []
     key = jax.random.key(seed)
     bar = tqdm(total=len(ids), desc=f"diagnose {split}", unit="query", dynamic_ncols=True, disable=not progress)
     with stage1_loader(dataset, cfg, training=False, frames=ids) as own_batches, \
@@ -153,11 +189,14 @@ def diagnose(run_dir: str, split: str, num_queries: int, steps: Sequence[int], s
         for batch, other in zip(own_batches, other_batches):
             for t in steps:
                 key, sub = jax.random.split(key)
-                batch_statistics(probe, variables, batch, other["image"], t, sub, schedule, sums[t])
+                seen = batch_statistics(probe, variables, batch, other["image"], t, sub, schedule, sums[t])
+                if t == shown_t and len(panels) < PICTURE_QUERIES:
+                    panels += attention_panels(dataset, batch, seen, PICTURE_QUERIES - len(panels))
             bar.update(len(batch["frame_id"]))
     bar.close()
-    return {"run": run_dir, "split": split, "queries": int(len(ids)), "step": meta.get("step"),
-            "t": {str(t): s.means() for t, s in sums.items()}}
+    summary = {"run": run_dir, "split": split, "queries": int(len(ids)), "step": meta.get("step"),
+               "t": {str(t): s.means() for t, s in sums.items()}, "picture_t": shown_t}
+    return summary, np.concatenate(panels, axis=0)
 
 
 def results_markdown(summary: dict) -> str:
@@ -182,7 +221,11 @@ def results_markdown(summary: dict) -> str:
               "what the particles attend to (in brackets the same under uniform attention). Photo TV: total "
               "variation between the attention with the query's photo and with a photo of another house "
               "(0 = the photo changes nothing). ε MSE: the noise prediction's error with either photo; the gap "
-              "is what the photo tells the denoiser at that noise level."]
+              "is what the photo tells the denoiser at that noise level.", "",
+              "![Where the particles at the true pose look](attention.png)", "",
+              "`attention.png`: the first queries' floorplans with the true pose (green) and, per denoiser "
+              "block, the attention of the particles at the true pose over the map tokens at t = "
+              f"{summary['picture_t']} (red, mean over heads and copies; uniform attention is an even tint)."]
     return "\n".join(lines) + "\n"
 
 
@@ -218,8 +261,9 @@ def main(argv: list[str] | None = None) -> None:
     validate.at_least(args.queries, 2, "--queries")
     out = validate.output_dir(args.out or os.path.join(args.checkpoint, f"diagnose_{args.split}"), "--out")
     run = _stage1_dir(args.checkpoint)
-    summary = diagnose(run, args.split, args.queries, args.t, args.seed, tuple(rest), not args.no_progress)
+    summary, picture = diagnose(run, args.split, args.queries, args.t, args.seed, tuple(rest), not args.no_progress)
     os.makedirs(out, exist_ok=True)
+    viz.write_png(os.path.join(out, "attention.png"), picture)
     text = results_markdown(summary)
     with open(os.path.join(out, "diagnose.md"), "w") as f:
         f.write(text)

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -94,7 +95,10 @@ def test_diagnose_cli_writes_its_table(trained_run, tmp_path):
         assert s["eps_mse_own"] != s["eps_mse_other_photo"]
     late, early = summary["t"]["500"], summary["t"]["0"]
     assert late["noise_sigma_m"] > early["noise_sigma_m"]
-    assert "| 500 |" in (out / "diagnose.md").read_text()
+    text = (out / "diagnose.md").read_text()
+    assert "| 500 |" in text and "(attention.png)" in text and summary["picture_t"] == 500
+    picture = cv2.imread(str(out / "attention.png"))
+    assert picture is not None and picture.shape[0] > picture.shape[1] // 2  # 3 queries x 2 blocks
 
 
 @pytest.mark.parametrize("args, message", [
