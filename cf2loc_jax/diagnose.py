@@ -253,11 +253,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="output folder (default: CHECKPOINT/diagnose_SPLIT)")
     p.add_argument("--no-progress", action="store_true")
-    args, rest = p.parse_known_args(argv)
+    args, rest = p.parse_with_overrides(argv)
     runtime.configure_cli()
-    bad = [a for a in rest if not a.startswith("--config.")]
-    if bad:
-        p.error(f"unrecognized arguments: {' '.join(bad)}")
     validate.at_least(args.queries, 2, "--queries")
     out = validate.output_dir(args.out or os.path.join(args.checkpoint, f"diagnose_{args.split}"), "--out")
     run = _stage1_dir(args.checkpoint)

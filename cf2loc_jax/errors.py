@@ -90,3 +90,12 @@ class ArgumentParser(argparse.ArgumentParser):
     def error(self, message: str):  # noqa: D102 - argparse API
         print(f"error: {self.prog}: {message}", file=sys.stderr)
         sys.exit(EXIT_BAD_INPUT)
+
+    def parse_with_overrides(self, argv: Sequence[str]) -> tuple[argparse.Namespace, list[str]]:
+        """``(args, overrides)``: the flags, and the ``--config.x=y`` overrides among the rest;
+        anything else is an unrecognised argument (one line, exit 2)."""
+        args, rest = self.parse_known_args(argv)
+        bad = [a for a in rest if not a.startswith("--config.")]
+        if bad:
+            self.error(f"unrecognized arguments: {' '.join(bad)}")
+        return args, rest

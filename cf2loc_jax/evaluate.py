@@ -392,11 +392,8 @@ def main(argv: list[str] | None = None) -> None:
     raymatch.add_arguments(p)
     figures.add_arguments(p)
     distributed.add_arguments(p)
-    args, rest = p.parse_known_args(argv)
+    args, rest = p.parse_with_overrides(argv)
     runtime.configure_cli()
-    bad = [a for a in rest if not a.startswith("--config.")]
-    if bad:
-        p.error(f"unrecognized arguments: {' '.join(bad)}")
     validate.at_least(args.batch_size, 0, "--batch-size")
     validate.at_least(args.max_queries, 0, "--max-queries")
     for flag, value in (("--steps", args.steps), ("--particles", args.particles), ("--candidates", args.candidates)):

@@ -168,11 +168,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--true-pose", type=float, nargs=3, metavar=("X_PX", "Y_PX", "THETA"),
                    help="draw a known pose too (green)")
     p.add_argument("--coarse", action="store_true", help="stage 1 only, even for a refiner run")
-    args, rest = p.parse_known_args(argv)
+    args, rest = p.parse_with_overrides(argv)
     runtime.configure_cli()
-    bad = [a for a in rest if not a.startswith("--config.")]
-    if bad:
-        p.error(f"unrecognized arguments: {' '.join(bad)}")
     if args.resolution is not None:
         validate.positive(args.resolution, "--resolution")
     if args.true_pose:

@@ -607,10 +607,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--workdir", required=True, help="run directory (resumes if it holds a checkpoint)")
     p.add_argument("--no-progress", action="store_true")
     distributed.add_arguments(p)
-    args, rest = p.parse_known_args(argv)
-    bad = [a for a in rest if not a.startswith("--config.")]
-    if bad:
-        p.error(f"unrecognized arguments: {' '.join(bad)}")
+    args, rest = p.parse_with_overrides(argv)
     output_dir(args.workdir, "--workdir")
     runtime.configure_cli()
     distributed.initialize(args)  # before the config file runs any JAX code

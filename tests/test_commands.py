@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from cf2loc_jax import checkpoints, configlib, evaluate, localize, train
+from cf2loc_jax import checkpoints, configlib, diagnose, evaluate, localize, train
 
 
 def _main_exit(main, argv, capsys):
@@ -92,6 +92,9 @@ def test_bad_input_is_one_line_and_exit_2(trained_run, tiny_dataset, tmp_path, c
         (evaluate.main, ["--method", "raymatch_oracle", "--root", str(tiny_dataset), "--multihost"], "one process"),
         (train.main, ["--config", str(tmp_path / "none.py"), "--workdir", str(tmp_path / "w")], "not found"),
         (train.main, ["--config", "configs/synthetic.py", "--workdir", str(tmp_path / "w"), "--lr=3"], "unrecognized"),
+        (evaluate.main, ["--checkpoint", str(run), "--stpes", "3"], "unrecognized arguments: --stpes 3"),
+        (localize.main, [img, fmap, "--checkpoint", str(run), "--resolution", "0.02", "--sed=1"], "unrecognized"),
+        (diagnose.main, ["--checkpoint", str(run), "--querys", "4"], "unrecognized arguments: --querys 4"),
     ]
     for main, argv, needle in cases:
         code, err = _main_exit(main, argv, capsys)
