@@ -19,7 +19,6 @@ where the particles at the true pose look; default ``RUN/diagnose_SPLIT``).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -114,12 +113,12 @@ def batch_statistics(probe, variables, batch: dict, other_image: np.ndarray, t: 
     sums.add("noise_sigma_m", np.sqrt(1 - float(schedule.alphas_cumprod[t]))
              * np.asarray(batch["wh"], np.float64).mean(1) * 0.5 * np.asarray(batch["resolution"]))
     picture = {"coords": np.asarray(coords)}
+    dist = token_distance_m(np.asarray(x_t), picture["coords"], batch["wh"], batch["resolution"])  # [B, P, N]
     for name in sorted(own):
         p, q = own[name], other[name]
         if name.startswith("denoiser/"):
             label = "pose_map/" + name.split("/")[1]
             picture[name.split("/")[1]] = p.mean((1, 2))
-            dist = token_distance_m(np.asarray(x_t), coords, batch["wh"], batch["resolution"])  # [B, P, N]
             sums.add(label + "/attended_m", np.sum(p * dist[:, None], -1))
             sums.add(label + "/uniform_m", dist.mean(-1))
         elif name == "map_encoder/image_attn":
@@ -166,9 +165,10 @@ def diagnose(run_dir: str, split: str, num_queries: int, steps: Sequence[int], s
     from cf2loc_jax import experiment
     from cf2loc_jax.data.pipeline import stage1_loader
     from cf2loc_jax.evaluate import photos_from_other_scenes
-    from cf2loc_jax.inference import load_stage1
+    from cf2loc_jax.inference import load_run
 
-    config, model, variables, meta = load_stage1(run_dir, overrides)
+    loaded = load_run(run_dir, overrides, coarse_only=True)  # a refiner run: its stage 1
+    config, model, variables, meta = loaded.config, loaded.stage1, loaded.stage1_vars, loaded.stage1_meta
     dataset = experiment.open_split(config, split, progress=False)
     if len(dataset) == 0:
         raise InputError(f"split {split!r} has no photos", config.dataset.root)
@@ -229,17 +229,6 @@ def results_markdown(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def parse_t(text: str) -> tuple[int, ...]:
-    """``--t 20,200,600`` -> sorted distinct diffusion steps (argparse type)."""
-    try:
-        steps = sorted({int(v) for v in text.split(",")})
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of diffusion steps") from None
-    if not steps or steps[0] < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: diffusion steps must be >= 0")
-    return tuple(steps)
-
-
 @cli
 def main(argv: list[str] | None = None) -> None:
     import sys
@@ -249,7 +238,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--checkpoint", required=True, help="a stage-1 run directory (or a refiner run: its stage 1)")
     p.add_argument("--split", default="test")
     p.add_argument("--queries", type=int, default=64, help="queries, spread evenly over the split")
-    p.add_argument("--t", type=parse_t, default=DEFAULT_T, help="diffusion steps to probe, e.g. 20,200,600")
+    p.add_argument("--t", type=validate.int_list("diffusion steps", 0, "20,200,600"), default=DEFAULT_T, help="diffusion steps to probe, e.g. 20,200,600")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="output folder (default: CHECKPOINT/diagnose_SPLIT)")
     p.add_argument("--no-progress", action="store_true")
@@ -257,8 +246,7 @@ def main(argv: list[str] | None = None) -> None:
     runtime.configure_cli()
     validate.at_least(args.queries, 2, "--queries")
     out = validate.output_dir(args.out or os.path.join(args.checkpoint, f"diagnose_{args.split}"), "--out")
-    run = _stage1_dir(args.checkpoint)
-    summary, picture = diagnose(run, args.split, args.queries, args.t, args.seed, tuple(rest), not args.no_progress)
+    summary, picture = diagnose(args.checkpoint, args.split, args.queries, args.t, args.seed, tuple(rest), not args.no_progress)
     os.makedirs(out, exist_ok=True)
     viz.write_png(os.path.join(out, "attention.png"), picture)
     text = results_markdown(summary)
@@ -267,15 +255,6 @@ def main(argv: list[str] | None = None) -> None:
     with open(os.path.join(out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
     print(text)
-
-
-def _stage1_dir(run_dir: str) -> str:
-    """The stage-1 run of ``run_dir`` (itself, or the one a refiner run was trained on)."""
-    from cf2loc_jax import checkpoints
-    from cf2loc_jax.inference import stage1_dir_of
-
-    config = checkpoints.read_config(run_dir)
-    return stage1_dir_of(run_dir, config) if config.get("stage") == 2 else run_dir
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from cf2loc_jax import metrics, plots, viz
+from cf2loc_jax import metrics, plots, validate, viz
 from cf2loc_jax.errors import InputError
 
 PREDICTIONS = "predictions.jsonl"
@@ -67,16 +67,7 @@ class Evaluated:
 # --------------------------------------------------------------------------- command line
 
 
-def parse_steps(text: str) -> tuple[int, ...]:
-    """``--steps-sweep 1,2,5,10,20`` -> sorted distinct step counts (argparse type: one line, exit 2)."""
-    try:
-        steps = sorted({int(v) for v in text.split(",")})
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of DDIM step counts, "
-                                         f"e.g. {DEFAULT_SWEEP}") from None
-    if not steps or steps[0] < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: every DDIM step count must be at least 1")
-    return tuple(steps)
+parse_steps = validate.int_list("DDIM step counts", 1, DEFAULT_SWEEP)  # --steps-sweep 1,2,5,10,20
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -8,6 +8,7 @@ everywhere.
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
 import tempfile
@@ -44,6 +45,23 @@ def at_least(value: int, minimum: int, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise InputError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return value
+
+
+def int_list(what: str, minimum: int, example: str) -> Callable[[str], tuple[int, ...]]:
+    """An argparse ``type``: ``"5,1,2"`` -> sorted distinct ints, each at least ``minimum``
+    (argparse turns the ``ArgumentTypeError`` into one line naming the flag, exit 2)."""
+
+    def parse(text: str) -> tuple[int, ...]:
+        try:
+            values = sorted({int(v) for v in text.split(",")})
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of {what}, "
+                                             f"e.g. {example}") from None
+        if not values or values[0] < minimum:
+            raise argparse.ArgumentTypeError(f"{text!r}: every one of the {what} must be at least {minimum}")
+        return tuple(values)
+
+    return parse
 
 
 def finite_all(values: Iterable[float], name: str) -> list[float]:
