@@ -26,12 +26,16 @@ from typing import Any
 import jax
 import numpy as np
 
-from cf2loc_jax import experiment, floorplan, geometry, runtime, validate, viz
+from cf2loc_jax.core import geometry, runtime, validate
+from cf2loc_jax.evaluation import viz
+from cf2loc_jax.floorplan import plan as floorplan
+from cf2loc_jax.floorplan import geometry as plan_geometry
+from cf2loc_jax.models import experiment
 from cf2loc_jax.data.layouts import gray_of, read_map_file, read_rgb
 from cf2loc_jax.data.transforms import floorplan_input, prepare_image
-from cf2loc_jax.errors import ArgumentParser, InputError, cli
-from cf2loc_jax.refiner import check_crop_fits
-from cf2loc_jax.inference import SamplerConfig, load_run, localize_two_stage, query_keys, stage1_localize
+from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
+from cf2loc_jax.models.refiner import check_crop_fits
+from cf2loc_jax.localization.inference import SamplerConfig, load_run, localize_two_stage, query_keys, stage1_localize
 
 
 WALL_BELOW = 128  # gray levels below this count as wall when checking a user's raster
@@ -46,7 +50,7 @@ def load_floorplan(path: str, resolution: float | None, representation: str) -> 
         fp = floorplan.Floorplan.from_json(path)
         if resolution:
             fp = fp.with_resolution(resolution)
-        gray, semantic = floorplan.render_gray(fp), floorplan.render_semantic(fp)
+        gray, semantic = plan_geometry.render_gray(fp), floorplan.render_semantic(fp)
         res = fp.resolution
     else:
         if not resolution:

@@ -5,7 +5,7 @@ Official configs/PoseQueryDiffusion_S3D.yaml: frozen DA-V2 ViT-S, 256x256 gray m
 legacy_normalized_v0 coordinates. Point dataset.root at the F3Loc-format S3D folder.
 """
 
-from cf2loc_jax.experiment import stage1_base
+from cf2loc_jax.models.experiment import stage1_base
 
 
 def get_config():

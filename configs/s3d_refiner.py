@@ -9,7 +9,7 @@ selection by val refined 0.5 m recall. Train on a stage-1 run (configs/s3d.py):
 ``--config.model.crop_size_m=3`` / ``7`` the crop-size study (Table 4).
 """
 
-from cf2loc_jax.experiment import refiner_base
+from cf2loc_jax.models.experiment import refiner_base
 
 
 def get_config():

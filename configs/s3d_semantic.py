@@ -5,7 +5,7 @@ Official configs/PoseQueryDiffusion_SemRayLoc_SemanticOneHot.yaml: the SemRayLoc
 semantic_onehot map input, metric_cell_center_v1 coordinates, 60 epochs.
 """
 
-from cf2loc_jax.experiment import stage1_base
+from cf2loc_jax.models.experiment import stage1_base
 
 
 def get_config():

@@ -5,7 +5,7 @@ with 5-channel one-hot crops (nearest resampling, border "other") of floorplan_s
 0.01 m/px. Stage 1: configs/s3d_semantic.py.
 """
 
-from cf2loc_jax.experiment import refiner_base
+from cf2loc_jax.models.experiment import refiner_base
 
 
 def get_config():

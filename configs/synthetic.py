@@ -18,7 +18,7 @@ Everything else (diffusion, 8 training particles, 64 particles x 10 DDIM steps, 
 augmentation p=0.5, AdamW, weight decay, clipping) follows the paper.
 """
 
-from cf2loc_jax.experiment import stage1_base
+from cf2loc_jax.models.experiment import stage1_base
 
 
 def get_config():

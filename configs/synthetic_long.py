@@ -13,7 +13,7 @@ repeating 1,800), validated on 480 photos every 2,000 steps. Resumes: it may spa
 
 import os
 
-from cf2loc_jax import configlib
+from cf2loc_jax.core import configlib
 
 
 def get_config():

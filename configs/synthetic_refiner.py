@@ -15,7 +15,7 @@ gain at this budget; 3 m crops at 64 px, hard negatives (data.jitter_negative_p=
 steps at lr 1e-3 were within the noise.
 """
 
-from cf2loc_jax.experiment import refiner_base
+from cf2loc_jax.models.experiment import refiner_base
 
 
 def get_config():

@@ -5,7 +5,7 @@ Official configs/PoseQueryDiffusion_ZInD_MainDiffusion.yaml: the layout written 
 validation on a fixed 10% subset (seed 42), 30 epochs.
 """
 
-from cf2loc_jax.experiment import stage1_base
+from cf2loc_jax.models.experiment import stage1_base
 
 
 def get_config():

@@ -5,7 +5,7 @@ zind layout (0.01 m/px), validation on the stage-1 run's fixed 10 % subset. Stag
 configs/zind.py.
 """
 
-from cf2loc_jax.experiment import refiner_base
+from cf2loc_jax.models.experiment import refiner_base
 
 
 def get_config():

@@ -5,7 +5,7 @@ floorplan_semantic.png decoded to 5 one-hot channels, metric_cell_center_v1, 60 
 10% validation subset.
 """
 
-from cf2loc_jax.experiment import stage1_base
+from cf2loc_jax.models.experiment import stage1_base
 
 
 def get_config():

@@ -4,7 +4,7 @@ Official configs/PoseLocalRefiner_ZInD_SemanticOneHot_Dense.yaml: one-hot crops 
 floorplan_semantic.png (0.01 m/px), 10 % validation subset. Stage 1: configs/zind_semantic.py.
 """
 
-from cf2loc_jax.experiment import refiner_base
+from cf2loc_jax.models.experiment import refiner_base
 
 
 def get_config():

@@ -6,7 +6,8 @@ import os
 
 import pytest
 
-from cf2loc_jax import configlib, experiment
+from cf2loc_jax.core import configlib
+from cf2loc_jax.models import experiment
 
 
 def tiny_config(root: str, **overrides):
@@ -54,7 +55,7 @@ def tiny_dataset(tmp_path_factory):
 @pytest.fixture(scope="session", autouse=True)
 def _compilation_cache(tmp_path_factory):
     """Share compiled XLA programs between tests (the train step is compiled by several)."""
-    from cf2loc_jax import runtime
+    from cf2loc_jax.core import runtime
 
     # One folder for all xdist workers of this run (basetemp's parent is shared by them).
     root = tmp_path_factory.getbasetemp()
@@ -66,7 +67,7 @@ def _compilation_cache(tmp_path_factory):
 @pytest.fixture(scope="session")
 def trained_run(tiny_dataset, tmp_path_factory):
     """A tiny stage-1 run directory: 6 steps, validation at 3 and 6, checkpoints."""
-    from cf2loc_jax import train
+    from cf2loc_jax.training import train
 
     run = tmp_path_factory.mktemp("run") / "tiny"
     c = tiny_config(tiny_dataset, **{"train.max_steps": 6, "train.eval_every_steps": 3})
@@ -98,7 +99,7 @@ def tiny_refiner_config(stage1_run, **overrides):
 @pytest.fixture(scope="session")
 def trained_refiner(trained_run, tmp_path_factory):
     """A tiny refiner run on the tiny stage-1 run: 4 steps, validation at 2 and 4."""
-    from cf2loc_jax import train
+    from cf2loc_jax.training import train
 
     run = tmp_path_factory.mktemp("refiner") / "tiny"
     c = tiny_refiner_config(trained_run[0], **{"train.max_steps": 4, "train.eval_every_steps": 2})

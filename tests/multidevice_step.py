@@ -10,7 +10,9 @@ import numpy as np
 sys.path.insert(0, sys.argv[2])
 from conftest import tiny_config  # noqa: E402
 
-from cf2loc_jax import experiment, runtime, sharding, train  # noqa: E402
+from cf2loc_jax.core import runtime, sharding
+from cf2loc_jax.models import experiment
+from cf2loc_jax.training import train  # noqa: E402
 from cf2loc_jax.data.pipeline import stage1_loader  # noqa: E402
 
 runtime.enable_compilation_cache(sys.argv[3])

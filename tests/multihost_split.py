@@ -1,6 +1,6 @@
 """Run by tests/test_multihost.py as each of two localhost processes (gloo CPU collectives):
 ``python tests/multihost_split.py PORT PROCESS_ID``. Splits query lists of several lengths with
-:func:`cf2loc_jax.distributed.split_queries` and checks that every process gets the rows one
+:func:`cf2loc_jax.core.distributed.split_queries` and checks that every process gets the rows one
 process computes on all queries, bitwise, for several dtypes and shapes; also takes a local
 copy of a replicated global array. Prints one JSON line."""
 
@@ -12,7 +12,7 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this tree's package, not an installed one
-from cf2loc_jax import distributed, sharding  # noqa: E402
+from cf2loc_jax.core import distributed, sharding  # noqa: E402
 
 PROCESSES = 2
 BATCH = 4  # global: 2 rows on each process's one device

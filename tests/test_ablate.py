@@ -15,9 +15,11 @@ import numpy as np
 import pytest
 import yaml
 
-from cf2loc_jax import ablate, inference, weights
-from cf2loc_jax.errors import InputError
-from cf2loc_jax.stage1 import Stage1Config
+from cf2loc_jax.localization import inference
+from cf2loc_jax.studies import ablate
+from cf2loc_jax.weights import keys as weights
+from cf2loc_jax.core.errors import InputError
+from cf2loc_jax.models.stage1 import Stage1Config
 
 ROOT = Path(__file__).resolve().parents[1]
 OFFICIAL_KEYS = json.loads((ROOT / "tests" / "fixtures" / "official_keys.json").read_text())
@@ -161,7 +163,9 @@ def test_bad_input_is_one_line_and_exit_2(tiny_dataset, tmp_path, capsys, monkey
 def test_a_run_from_before_the_switch_keeps_its_model(tiny_dataset, tmp_path):
     """A config.json written before ``model.relative_bias`` existed is the same model as the
     default (it resumes) and not the no-bias one (refused before any step)."""
-    from cf2loc_jax import configlib, experiment, train
+    from cf2loc_jax.core import configlib
+    from cf2loc_jax.models import experiment
+    from cf2loc_jax.training import train
     from tests.conftest import tiny_config
 
     config = tiny_config(tiny_dataset)

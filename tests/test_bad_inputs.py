@@ -11,7 +11,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cf2loc_jax import convert, evaluate, localize, train
+from cf2loc_jax import localize
+from cf2loc_jax.evaluation import evaluate
+from cf2loc_jax.training import train
+from cf2loc_jax.weights import convert
 from cf2loc_jax.data import check, prepare_zind
 from cf2loc_jax.data.layouts import read_map_file, read_rgb
 from cf2loc_jax.synthetic import __main__ as synthetic

@@ -10,8 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cf2loc_jax import checkpoints, configlib, experiment
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.core import configlib
+from cf2loc_jax.models import experiment
+from cf2loc_jax.weights import checkpoints
+from cf2loc_jax.core.errors import InputError
 
 
 def _trees(step: int):

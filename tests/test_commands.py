@@ -11,7 +11,12 @@ import numpy as np
 import pytest
 import yaml
 
-from cf2loc_jax import checkpoints, configlib, diagnose, evaluate, localize, train
+from cf2loc_jax import localize
+from cf2loc_jax.core import configlib
+from cf2loc_jax.evaluation import evaluate
+from cf2loc_jax.studies import diagnose
+from cf2loc_jax.training import train
+from cf2loc_jax.weights import checkpoints
 
 
 def _main_exit(main, argv, capsys):
@@ -124,7 +129,7 @@ def test_wrong_stage_and_mismatched_checkpoint_are_refused(trained_run, tmp_path
 def test_top_down_plans_are_flipped_for_the_model_and_back(trained_run, tiny_dataset, tmp_path):
     import cv2
 
-    from cf2loc_jax import geometry
+    from cf2loc_jax.core import geometry
 
     run, _, _ = trained_run
     scene = yaml.safe_load((tiny_dataset / "split.yaml").read_text())["test"][0]

@@ -4,8 +4,8 @@ import textwrap
 
 import pytest
 
-from cf2loc_jax import configlib
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.core import configlib
+from cf2loc_jax.core.errors import InputError
 
 CONFIG = """
 import ml_collections

@@ -21,8 +21,10 @@ import numpy as np
 import pytest
 import yaml
 
-from cf2loc_jax import checkpoints, convert, diffusion, experiment, inference, torch_checkpoint, weights
-from cf2loc_jax.stage1 import Stage1Config, Stage1Model
+from cf2loc_jax.localization import inference
+from cf2loc_jax.models import diffusion, experiment
+from cf2loc_jax.weights import checkpoints, convert, keys as weights, torch_checkpoint
+from cf2loc_jax.models.stage1 import Stage1Config, Stage1Model
 
 # test helpers beside this file
 import torchsave  # noqa: I001

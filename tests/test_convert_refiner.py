@@ -15,9 +15,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cf2loc_jax import convert, inference
-from cf2loc_jax.errors import InputError
-from cf2loc_jax.stage1 import Stage1Model
+from cf2loc_jax.localization import inference
+from cf2loc_jax.weights import convert
+from cf2loc_jax.core.errors import InputError
+from cf2loc_jax.models.stage1 import Stage1Model
 from test_convert import lightning_checkpoint, official_config, run_main, with_schedule, write_yaml
 from test_parity import assert_close, unpack_state, vit_config
 

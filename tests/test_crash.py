@@ -11,11 +11,13 @@ import jax
 import numpy as np
 import pytest
 
-from cf2loc_jax import checkpoints, faults, train
+from cf2loc_jax.core import faults
+from cf2loc_jax.training import train
+from cf2loc_jax.weights import checkpoints
 from cf2loc_jax.bench.kill_campaign import (
     committed_steps, compare_runs, killed, partial_checkpoints, read_metrics, run_start, train_command,
 )
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.core.errors import InputError
 from conftest import tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,11 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cf2loc_jax import floorplan as F
-from cf2loc_jax import rays
+from cf2loc_jax.floorplan import plan as F
+
+from cf2loc_jax.floorplan import geometry as plan_geometry
+from cf2loc_jax.floorplan import rays
 from cf2loc_jax.data import layouts as L
 from cf2loc_jax.data import writer as W
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.core.errors import InputError
 from cf2loc_jax.synthetic.houses import PRESETS
 from cf2loc_jax.synthetic.render import Camera
 from cf2loc_jax.synthetic.writer import DatasetSpec, write_dataset
@@ -40,9 +42,9 @@ def demo_scene(n: int = 6, image_hw: tuple[int, int] = (24, 40), seed: int = 0, 
     """Arrays of one scene in the internal convention: map, semantic map, poses, depth, images."""
     rng = np.random.default_rng(seed)
     fp = demo_floorplan(resolution)
-    gray = F.render_gray(fp)
+    gray = plan_geometry.render_gray(fp)
     semantic = F.render_semantic(fp)
-    free = np.argwhere(F.free_mask(fp) & (F.semantic_labels(semantic) == F.LABEL_FREE))
+    free = np.argwhere(plan_geometry.free_mask(fp) & (F.semantic_labels(semantic) == F.LABEL_FREE))
     rc = free[rng.choice(len(free), n, replace=False)]
     poses = np.stack([rc[:, 1] + rng.random(n), rc[:, 0] + rng.random(n), rng.uniform(0, 2 * math.pi, n)], 1)
     depth = rays.depth_columns(gray, poses, resolution)

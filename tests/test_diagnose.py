@@ -12,9 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cf2loc_jax import diagnose, experiment, geometry
-from cf2loc_jax import train as train_lib
-from cf2loc_jax.encoders.map_encoder import METRIC_CONVENTION
+from cf2loc_jax.core import geometry
+from cf2loc_jax.models import experiment
+from cf2loc_jax.studies import diagnose
+from cf2loc_jax.training import train as train_lib
+from cf2loc_jax.models.encoders.map_encoder import METRIC_CONVENTION
 from tests.conftest import tiny_config
 
 

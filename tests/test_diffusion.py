@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cf2loc_jax import diffusion as D
-from cf2loc_jax import geometry as G
+from cf2loc_jax.models import diffusion as D
+from cf2loc_jax.core import geometry as G
 
 T = D.NUM_TRAIN_STEPS
 

@@ -14,16 +14,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cf2loc_jax.denoiser import PoseDenoiser, RelativePose, sinusoidal_embedding
-from cf2loc_jax.encoders import interpolate, layers
-from cf2loc_jax.encoders.image_encoder import ImageEncoder, pad_to_multiple
-from cf2loc_jax.encoders.map_encoder import (
+from cf2loc_jax.models.denoiser import PoseDenoiser, RelativePose, sinusoidal_embedding
+from cf2loc_jax.models.encoders import interpolate, layers
+from cf2loc_jax.models.encoders.image_encoder import ImageEncoder, pad_to_multiple
+from cf2loc_jax.models.encoders.map_encoder import (
     LEGACY_CONVENTION,
     METRIC_CONVENTION,
     map_token_coordinates,
 )
-from cf2loc_jax.encoders.vit import ViTConfig
-from cf2loc_jax.stage1 import Stage1Config, Stage1Model
+from cf2loc_jax.models.encoders.vit import ViTConfig
+from cf2loc_jax.models.stage1 import Stage1Config, Stage1Model
 
 def key(seed: int) -> jax.Array:
     """A PRNG key whose sampling compiles fast on CPU (threefry takes seconds per call here)."""

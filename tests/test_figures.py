@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cf2loc_jax import evaluate, figures, metrics, plots
+from cf2loc_jax.evaluation import evaluate, figures, metrics, plots, predictions
 
 
 def _main_exit(argv, capsys):
@@ -79,7 +79,7 @@ def test_sweep_row_recalls_follow_the_predictions():
     res = np.full(n, 0.1)  # m per px
     coarse = np.array([[3.0, 0, 0], [8.0, 0, 0], [20.0, 0, 0], [4.0, 0, np.pi]])  # 0.3, 0.8, 2.0 m; 0.4 m but 180 deg
     fine = np.array([[1.0, 0, 0], [4.0, 0, 0], [9.0, 0, 0.1], [1.0, 0, 0]])
-    p = evaluate.Predictions(np.arange(n), coarse, true, res, coarse[:, None], coarse[:, None], np.ones((n, 1)),
+    p = predictions.Predictions(np.arange(n), coarse, true, res, coarse[:, None], coarse[:, None], np.ones((n, 1)),
                              np.ones((n, 1), bool), np.array([1.0, 2.0, 3.0, 10.0]), refined=fine[:, None],
                              score=np.zeros((n, 1)), final=fine, stage2_ms=np.array([1.0, 1.0, 1.0, 1.0]))
     row = figures.sweep_row(5, p)

@@ -9,10 +9,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cf2loc_jax import floorplan as F
-from cf2loc_jax import geometry as G
-from cf2loc_jax import rays
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.floorplan import plan as F
+
+from cf2loc_jax.floorplan import geometry as plan_geometry
+from cf2loc_jax.core import geometry as G
+from cf2loc_jax.floorplan import rays
+from cf2loc_jax.core.errors import InputError
 
 T = 0.12  # wall thickness of the two-room fixture
 
@@ -65,7 +67,7 @@ def test_json_round_trip(fp, tmp_path):
     np.testing.assert_allclose(back.rooms[1], fp.rooms[1])
     assert (back.resolution, back.width_px, back.height_px, back.wall_thickness) == (
         fp.resolution, fp.width_px, fp.height_px, fp.wall_thickness)
-    np.testing.assert_array_equal(F.render_gray(back), F.render_gray(fp))
+    np.testing.assert_array_equal(plan_geometry.render_gray(back), plan_geometry.render_gray(fp))
 
 
 def test_json_nested_under_floorplan_key_and_fitted_size(fp, tmp_path):
@@ -80,13 +82,13 @@ def test_json_nested_under_floorplan_key_and_fitted_size(fp, tmp_path):
 def test_with_resolution_keeps_metres(fp):
     fine = fp.with_resolution(0.01)
     assert fine.width_m == pytest.approx(fp.width_m) and fine.height_px == 2 * fp.height_px
-    g = F.render_gray(fine)
+    g = plan_geometry.render_gray(fine)
     # The top wall of room 1 at y = 0.51 m is row floor(51) at 0.01 m/px.
     assert g[51, 200] == 0 and g[50, 200] == 255 and g[52, 200] == 255
 
 
 def test_door_gap_is_open_and_closed_across_the_wall(fp):
-    g = F.render_gray(fp)
+    g = plan_geometry.render_gray(fp)
     # At the door's height the wall between the rooms is open ...
     row = int(1.96 / 0.02)
     assert np.all(g[row, int(4.4 / 0.02):int(4.8 / 0.02)] == 255)
@@ -153,18 +155,18 @@ def test_valid_fixture_validates(fp):
 
 def test_self_intersection_helper():
     square = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
-    assert F.polygon_self_intersection(square) is None
-    assert F.polygon_self_intersection(np.array([[0, 0], [2, 0], [2, 1], [1, 0], [0, 1]], float)) is not None
+    assert plan_geometry.polygon_self_intersection(square) is None
+    assert plan_geometry.polygon_self_intersection(np.array([[0, 0], [2, 0], [2, 1], [1, 0], [0, 1]], float)) is not None
     el = np.array([[0, 0], [2, 0], [2, 1], [1, 1], [1, 2], [0, 2]], float)
-    assert F.polygon_self_intersection(el) is None
-    assert F.polygon_area(el) == pytest.approx(3.0)
+    assert plan_geometry.polygon_self_intersection(el) is None
+    assert plan_geometry.polygon_area(el) == pytest.approx(3.0)
 
 
 # --------------------------------------------------------------------------- rasters
 
 
 def test_render_gray_is_one_pixel_lines_on_white(fp):
-    g = F.render_gray(fp)
+    g = plan_geometry.render_gray(fp)
     assert g.dtype == np.uint8 and g.shape == (fp.height_px, fp.width_px)
     assert set(np.unique(g)) == {0, 255}
     col = g[:, int(2.0 / 0.02)]
@@ -173,7 +175,7 @@ def test_render_gray_is_one_pixel_lines_on_white(fp):
 
 
 def test_gray_map_depth_matches_metric_distance(fp):
-    g = F.render_gray(fp)
+    g = plan_geometry.render_gray(fp)
     pose = np.array([[2.0 / 0.02, 2.0 / 0.02, -math.pi / 2]])  # looking up (-y) at the top wall
     d = rays.depth_columns(g, pose, 0.02)
     centre = np.abs(rays.column_angles()).argmin()
@@ -181,7 +183,7 @@ def test_gray_map_depth_matches_metric_distance(fp):
 
 
 def test_free_mask_inside_rooms_only(fp):
-    m = F.free_mask(fp)
+    m = plan_geometry.free_mask(fp)
     assert m[int(2 / 0.02), int(2 / 0.02)] and not m[5, 5]
     assert not m[int(2 / 0.02), int(4.57 / 0.02)]  # inside the wall between the rooms
     assert m.sum() == pytest.approx((4.0 * 3.0 + 2.88 * 3.0) / 0.02**2, rel=0.03)
@@ -219,7 +221,7 @@ def test_onehot():
 
 
 def test_read_floorplan_png(fp, tmp_path):
-    g, rgb = F.render_gray(fp)[:200, :400], F.render_semantic(fp)
+    g, rgb = plan_geometry.render_gray(fp)[:200, :400], F.render_semantic(fp)
     cv2.imwrite(str(tmp_path / "map.png"), g)
     cv2.imwrite(str(tmp_path / "sem.png"), rgb[..., ::-1])
     np.testing.assert_array_equal(F.read_floorplan_png(tmp_path / "map.png"), g)
@@ -325,13 +327,13 @@ def test_crop_pixel_mapping_round_trip(a, b, res, oriented):
 def test_polygon_mask_matches_point_in_polygon():
     el = np.array([[0.31, 0.27], [2.05, 0.27], [2.05, 1.13], [1.17, 1.13], [1.17, 1.9], [0.31, 1.77]])
     res, h, w = 0.05, 44, 46
-    mask = F.polygon_mask([el], res, h, w)
+    mask = plan_geometry.polygon_mask([el], res, h, w)
     rr, cc = np.mgrid[:h, :w]
     contour = (el / res).astype(np.float32).reshape(-1, 1, 2)
     ref = np.array([cv2.pointPolygonTest(contour, (float(c) + 0.5, float(r) + 0.5), False) > 0
                     for r, c in zip(rr.ravel(), cc.ravel())]).reshape(h, w)
     np.testing.assert_array_equal(mask, ref)
-    assert mask.sum() * res**2 == pytest.approx(abs(F.polygon_area(el)), rel=0.05)
+    assert mask.sum() * res**2 == pytest.approx(abs(plan_geometry.polygon_area(el)), rel=0.05)
 
 
 def test_schema_doc_example_is_valid():

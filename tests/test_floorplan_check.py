@@ -11,9 +11,11 @@ import warnings
 import numpy as np
 import pytest
 
-from cf2loc_jax import floorplan as F
-from cf2loc_jax import floorplan_check as C
-from cf2loc_jax.errors import InputError, InputErrors
+from cf2loc_jax.floorplan import plan as F
+
+from cf2loc_jax.floorplan import geometry as plan_geometry
+from cf2loc_jax.floorplan import check as C
+from cf2loc_jax.core.errors import InputError, InputErrors
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RES = 0.02
@@ -92,9 +94,9 @@ def test_walls_through_doors_are_rejected_and_fix_cuts_the_gaps(tmp_path):
     fixed, changes = C.repair(fp)
     assert errors_of(fixed) == [] and any("cut door 0's gap (0.900 m) out of wall 4" in c for c in changes)
     assert fp.with_door_gaps().validate()  # with_door_gaps' output validates
-    gray = F.render_gray(fixed)
+    gray = plan_geometry.render_gray(fixed)
     row, col = int(1.96 / RES), int(4.51 / RES)
-    assert gray[row, col] == 255 and F.render_gray(fp)[row, col] == 0  # the doorway is open now
+    assert gray[row, col] == 255 and plan_geometry.render_gray(fp)[row, col] == 0  # the doorway is open now
     # A wall crossing the doorway at right angles is caught too.
     across = plan([TOP, RIGHT, BOTTOM, LEFT] + MID + [[[4.3, 1.9], [4.8, 1.9]]])
     assert [(f.kind, f.subject) for f in errors_of(across)] == [("wall-crosses-door", "wall 6")]
@@ -108,7 +110,7 @@ def test_with_door_gaps_never_deletes_silently_nor_warns_on_zero_length():
         fp.with_door_gaps()
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no NumPy divide warnings on the zero-length door
-        cut, changes = F.cut_door_gaps(fp, on_covered="remove")
+        cut, changes = plan_geometry.cut_door_gaps(fp, on_covered="remove")
     assert changes == ["removed wall 6 (0.900 m): it lies entirely under door 0"]
     assert len(cut.walls) == len(fp.walls) - 1  # the zero-length wall is kept for the checker to report
     assert any(np.array_equal(w, [[2.0, 2.0], [2.0, 2.0]]) for w in cut.walls)
@@ -124,10 +126,10 @@ def test_door_gaps_in_thick_walls_close_the_body_even_at_a_wall_end():
     t = 0.12
     faces = [[[4.45, 0.51], [4.45, 2.41]], [[4.57, 0.51], [4.57, 2.41]]]
     fp = F.Floorplan.fit(faces + [TOP], [np.asarray(A)], RES, wall_thickness=t, doors=[[[4.51, 1.51], [4.51, 2.41]]])
-    cut, changes = F.cut_door_gaps(fp)
+    cut, changes = plan_geometry.cut_door_gaps(fp)
     jambs = [w for w in cut.walls if abs(w[0, 1] - w[1, 1]) < 1e-9 and abs(w[0, 0] - w[1, 0]) == pytest.approx(t)]
     assert len(jambs) == 2 and sum("closed" in c for c in changes) == 2
-    again, more = F.cut_door_gaps(cut)  # idempotent: nothing left to cut, no duplicate jambs
+    again, more = plan_geometry.cut_door_gaps(cut)  # idempotent: nothing left to cut, no duplicate jambs
     assert more == [] and len(again.walls) == len(cut.walls)
 
 

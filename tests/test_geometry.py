@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from cf2loc_jax import geometry as G
-from cf2loc_jax import rays
+from cf2loc_jax.core import geometry as G
+from cf2loc_jax.floorplan import rays
 
 finite = st.floats(-50.0, 50.0, allow_nan=False, width=64)
 angle = st.floats(-20.0, 20.0, allow_nan=False, width=64)

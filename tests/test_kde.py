@@ -7,8 +7,8 @@ import jax
 import numpy as np
 import pytest
 
-from cf2loc_jax import geometry as G
-from cf2loc_jax import kde
+from cf2loc_jax.core import geometry as G
+from cf2loc_jax.models import kde
 
 RES = 0.02  # m/px (S3D)
 P = 64

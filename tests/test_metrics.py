@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from cf2loc_jax import metrics
+from cf2loc_jax.evaluation import metrics
 
 
 def test_errors_and_both_conventions():
@@ -55,7 +55,7 @@ def leaky_plan():
     """Two rooms either side of a 0.12 m wall whose body is open at both ends (as room outlines
     leave it): the door's gap is cut in both faces but nothing closes the body at its jambs, so
     the doorway reaches into the wall body and through it to the outside."""
-    from cf2loc_jax import floorplan as F
+    from cf2loc_jax.floorplan import plan as F
 
     a = [[0.51, 0.51], [4.51, 0.51], [4.51, 3.51], [0.51, 3.51]]
     b = [[4.63, 0.51], [7.51, 0.51], [7.51, 3.51], [4.63, 3.51]]
@@ -67,8 +67,9 @@ def leaky_plan():
 
 
 def test_chance_level_counts_the_rooms_not_a_leaking_flood_fill(tmp_path):
-    from cf2loc_jax import floorplan as F
-    from cf2loc_jax import floorplan_check
+    from cf2loc_jax.floorplan import plan as F
+    from cf2loc_jax.floorplan import geometry as plan_geometry
+    from cf2loc_jax.floorplan import check as floorplan_check
     from cf2loc_jax.data import layouts as L
     from cf2loc_jax.synthetic.houses import PRESETS
     from cf2loc_jax.synthetic.render import Camera
@@ -78,7 +79,7 @@ def test_chance_level_counts_the_rooms_not_a_leaking_flood_fill(tmp_path):
     found = floorplan_check.find_problems(fp)
     # Valid, with a warning about exactly this leak: each room opens into the wall body.
     assert [(f.kind, f.subject) for f in found] == [("open-to-outside", "room 0"), ("open-to-outside", "room 1")]
-    gray = F.render_gray(fp)
+    gray = plan_geometry.render_gray(fp)
     true = np.array([[2.0 / 0.02, 2.0 / 0.02, 0.0]])
     flood = F.flood_free_space(gray, true)
     rooms, source = F.camera_free_space(gray, 0.02, true, None)
@@ -86,7 +87,7 @@ def test_chance_level_counts_the_rooms_not_a_leaking_flood_fill(tmp_path):
     path = tmp_path / "leaky.json"
     fp.to_json(path)
     rooms, source = F.camera_free_space(gray, 0.02, true, str(path))
-    assert source == F.FREE_SPACE_ROOMS and np.array_equal(rooms, F.free_mask(fp))
+    assert source == F.FREE_SPACE_ROOMS and np.array_equal(rooms, plan_geometry.free_mask(fp))
     assert flood[5, 5] and not rooms[5, 5]  # the flood fill reached the outside corner
     assert flood.sum() > 1.5 * rooms.sum()
     # Through a dataset rendered from the plan: the rooms give the higher, honest chance level.

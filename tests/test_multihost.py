@@ -18,11 +18,13 @@ import jax
 import numpy as np
 import pytest
 
-from cf2loc_jax import distributed, experiment, inference
+from cf2loc_jax.core import distributed
+from cf2loc_jax.localization import inference
+from cf2loc_jax.models import experiment
 from cf2loc_jax.bench.kill_campaign import compare_runs, read_metrics, train_command
 from cf2loc_jax.data.pipeline import stage1_loader
-from cf2loc_jax.distributed import check_arguments, gather_rows, query_share
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.core.distributed import check_arguments, gather_rows, query_share
+from cf2loc_jax.core.errors import InputError
 from conftest import tiny_config
 from test_crash import FAST_COMPILE_FLAGS, write_config
 
@@ -231,8 +233,8 @@ def test_each_process_reads_its_rows_of_the_same_global_batches(tiny_dataset):
     (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"], r"\[0, 2\)"),
 ])
 def test_bad_multihost_flags_are_one_line(argv, message):
-    from cf2loc_jax import distributed
-    from cf2loc_jax.errors import ArgumentParser
+    from cf2loc_jax.core import distributed
+    from cf2loc_jax.core.errors import ArgumentParser
 
     p = ArgumentParser()
     distributed.add_arguments(p)

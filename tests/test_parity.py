@@ -1,7 +1,7 @@
-"""Numerical parity with the official PyTorch code (golden fixtures from bin/make_parity_fixtures).
+"""Numerical parity with the official PyTorch code (golden fixtures from tools/make_parity_fixtures).
 
 Every comparison is max |JAX - official| <= 1e-4 on the official module's own outputs, with the
-official weights converted by cf2loc_jax.weights. Sampled poses are compared in the
+official weights converted by cf2loc_jax.weights.keys. Sampled poses are compared in the
 normalised diffusion state (and in pixels at the same tolerance scaled by the map half-size).
 """
 
@@ -17,11 +17,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cf2loc_jax import weights
-from cf2loc_jax.encoders import interpolate
-from cf2loc_jax.encoders.map_encoder import CONVENTIONS, ResNetFloorplanEncoder
-from cf2loc_jax.encoders.vit import DinoViT, ViTConfig, pos_embed_scale
-from cf2loc_jax.stage1 import Encoding, Stage1Config, Stage1Model
+from cf2loc_jax.weights import keys as weights
+from cf2loc_jax.models.encoders import interpolate
+from cf2loc_jax.models.encoders.map_encoder import CONVENTIONS, ResNetFloorplanEncoder
+from cf2loc_jax.models.encoders.vit import DinoViT, ViTConfig, pos_embed_scale
+from cf2loc_jax.models.stage1 import Encoding, Stage1Config, Stage1Model
 
 FIXTURES = Path(__file__).parent / "fixtures"
 TOL = 1e-4
@@ -261,10 +261,10 @@ def _official_schedule_buffers(s1) -> dict[str, np.ndarray]:
 
 def test_ddim_particles_match_official(encoded, s1):
     diffusion = pytest.importorskip(
-        "cf2loc_jax.diffusion",
-        reason="cf2loc_jax.diffusion (cosine schedule + DDIM) is not on this branch yet",
+        "cf2loc_jax.models.diffusion",
+        reason="cf2loc_jax.models.diffusion (cosine schedule + DDIM) is not on this branch yet",
     )
-    from cf2loc_jax import geometry
+    from cf2loc_jax.core import geometry
 
     buffers = _official_schedule_buffers(s1)
     schedule = diffusion.cosine_schedule(num_steps=1000, s=0.008)
@@ -292,7 +292,7 @@ def test_ddim_particles_match_official(encoded, s1):
 
 def test_kde_pick_matches_official_select_pose_mode(s1):
     kde = pytest.importorskip(
-        "cf2loc_jax.kde", reason="cf2loc_jax.kde (SE(2) KDE) is not on this branch yet"
+        "cf2loc_jax.models.kde", reason="cf2loc_jax.models.kde (SE(2) KDE) is not on this branch yet"
     )
     cfg = json.loads(str(s1["config_json"]))
     for short in SHORT:

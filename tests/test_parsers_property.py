@@ -15,9 +15,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cf2loc_jax import configlib, experiment, floorplan
+from cf2loc_jax.core import configlib
+from cf2loc_jax.floorplan import plan as floorplan
+from cf2loc_jax.floorplan import geometry as plan_geometry
+from cf2loc_jax.models import experiment
 from cf2loc_jax.data import layouts, writer
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.core.errors import InputError
 
 SETTINGS = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -72,8 +75,8 @@ def _parse_plan_text(text: str, where: str):
         return None
     # A plan that was accepted is usable: finite, inside its raster, renders.
     assert all(np.all(np.isfinite(s)) for s in (fp.walls, fp.doors, fp.windows, *fp.rooms))
-    assert 1 <= fp.width_px <= floorplan.MAX_RASTER_PX and 1 <= fp.height_px <= floorplan.MAX_RASTER_PX
-    assert floorplan.render_gray(fp).shape == (fp.height_px, fp.width_px)
+    assert 1 <= fp.width_px <= plan_geometry.MAX_RASTER_PX and 1 <= fp.height_px <= plan_geometry.MAX_RASTER_PX
+    assert plan_geometry.render_gray(fp).shape == (fp.height_px, fp.width_px)
     return fp
 
 

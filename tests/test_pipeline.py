@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cf2loc_jax import floorplan as F
-from cf2loc_jax import geometry as G
+from cf2loc_jax.floorplan import plan as F
+from cf2loc_jax.core import geometry as G
 from cf2loc_jax.data import open_dataset
 from cf2loc_jax.data import transforms as T
 from cf2loc_jax.data.config import IMAGENET_MEAN, IMAGENET_STD, DataConfig
 from cf2loc_jax.data.pipeline import BatchLoader, batch_spec, stage1_loader, stage2_loader
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.core.errors import InputError
 from test_data_layouts import demo_scene, write_demo_dataset
 
 SMALL = dict(image_size=(24, 40), floorplan_size=(32, 48), refiner_crop_out_size=32, batch_size=4, num_workers=0)
@@ -303,7 +303,7 @@ def test_loaders_and_check_import_no_jax():
 
 
 def test_frames_restrict_the_stream_to_a_subset(tiny_dataset):
-    from cf2loc_jax import experiment
+    from cf2loc_jax.models import experiment
     from conftest import tiny_config
 
     c = tiny_config(tiny_dataset, **{"dataset.val_subset_fraction": 0.5})

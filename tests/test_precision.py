@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cf2loc_jax import experiment
-from cf2loc_jax.encoders.layers import matmul
-from cf2loc_jax.encoders.vit import DinoViT, ViTConfig
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.models import experiment
+from cf2loc_jax.models.encoders.layers import matmul
+from cf2loc_jax.models.encoders.vit import DinoViT, ViTConfig
+from cf2loc_jax.core.errors import InputError
 
 TINY = ViTConfig(embed_dim=32, depth=2, num_heads=2, pos_grid=4)
 

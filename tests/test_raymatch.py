@@ -15,8 +15,11 @@ import numpy as np
 import pytest
 import yaml
 
-from cf2loc_jax import checkpoints, evaluate, experiment, raymatch, rays
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.evaluation import evaluate, raymatch
+from cf2loc_jax.floorplan import rays
+from cf2loc_jax.models import experiment
+from cf2loc_jax.weights import checkpoints
+from cf2loc_jax.core.errors import InputError
 
 RES = 0.02  # m/px, the S3D layout's
 
@@ -225,7 +228,7 @@ def test_learned_cli_uses_the_depth_head_and_refuses_runs_without_one(tiny_datas
     s = json.loads((out / "summary.json").read_text())
     assert s["method"] == "raymatch" and s["timing"]["depth_ms_per_query"] > 0
     # Rows follow the frames asked for, whatever order the loader yields them in.
-    from cf2loc_jax.inference import load_stage1
+    from cf2loc_jax.localization.inference import load_stage1
 
     config, model, variables, _ = load_stage1(str(run))
     ds = experiment.open_split(config, "test", False)

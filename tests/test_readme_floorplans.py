@@ -11,7 +11,7 @@ import sys
 import cv2
 import pytest
 
-from cf2loc_jax import floorplan as F
+from cf2loc_jax.floorplan import plan as F
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SECTION = "## Your own floorplans"

@@ -1,9 +1,9 @@
 """Stage 2: the dense refiner and its in-jit crop against the official code (tests/fixtures/refiner.npz).
 
-Crops: the official ``crop_to_refiner_tensor`` (OpenCV) vs :func:`cf2loc_jax.crops.local_crops`
+Crops: the official ``crop_to_refiner_tensor`` (OpenCV) vs :func:`cf2loc_jax.models.crops.local_crops`
 (a gather + resampling matrices): grey levels agree within 1 of 255 (OpenCV's fixed-point
 resize weights), labels everywhere but at rounding ties. Network: the official
-``DensePoseLocalRefiner`` at a tiny config, converted by :func:`cf2loc_jax.weights.convert_refiner`,
+``DensePoseLocalRefiner`` at a tiny config, converted by :func:`cf2loc_jax.weights.keys.convert_refiner`,
 on the official crops: every output within 1e-4.
 """
 
@@ -17,9 +17,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cf2loc_jax import crops, floorplan, refiner, weights
-from cf2loc_jax.refiner import DenseRefiner, RefinerConfig
-from cf2loc_jax.stage1 import Stage1Config, Stage1Model
+from cf2loc_jax.floorplan import plan as floorplan
+from cf2loc_jax.models import crops, refiner
+from cf2loc_jax.weights import keys as weights
+from cf2loc_jax.models.refiner import DenseRefiner, RefinerConfig
+from cf2loc_jax.models.stage1 import Stage1Config, Stage1Model
 from tests.test_parity import _load, assert_close, unpack_state, vit_config
 
 CROP_CASES = {  # name -> (size_m, out_px, oriented, nearest)

@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cf2loc_jax.denoiser import RELATIVE_BIAS_HIDDEN, RelativeBias, RelativePose
-from cf2loc_jax.encoders.layers import MLP
-from cf2loc_jax.encoders.map_encoder import METRIC_CONVENTION, map_token_coordinates
+from cf2loc_jax.models.denoiser import RELATIVE_BIAS_HIDDEN, RelativeBias, RelativePose
+from cf2loc_jax.models.encoders.layers import MLP
+from cf2loc_jax.models.encoders.map_encoder import METRIC_CONVENTION, map_token_coordinates
 
 
 def test_relative_bias_equals_the_mlp_on_channels_last_features():

@@ -10,9 +10,15 @@ import jax
 import numpy as np
 import pytest
 
-from cf2loc_jax import checkpoints, evaluate, experiment, inference, localize, sharding, train
+from cf2loc_jax import localize
+from cf2loc_jax.core import sharding
+from cf2loc_jax.evaluation import evaluate
+from cf2loc_jax.localization import inference
+from cf2loc_jax.models import experiment
+from cf2loc_jax.training import train
+from cf2loc_jax.weights import checkpoints
 from cf2loc_jax.data.pipeline import stage2_loader
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.core.errors import InputError
 from conftest import tiny_refiner_config
 
 
@@ -130,7 +136,7 @@ def test_hard_negatives_only_in_training_and_masked(trained_run):
     evaluation streams never draw them; masked samples do not move the residual losses."""
     import jax.numpy as jnp
 
-    from cf2loc_jax import refiner
+    from cf2loc_jax.models import refiner
 
     c = tiny_refiner_config(trained_run[0], **{"data.jitter_negative_p": 0.5, "data.batch_size": 24})
     c, _ = train.with_stage1(c, str(trained_run[0]))

@@ -12,12 +12,14 @@ import numpy as np
 import pytest
 import yaml
 
-from cf2loc_jax import floorplan as F
-from cf2loc_jax import rays
+from cf2loc_jax.floorplan import plan as F
+
+from cf2loc_jax.floorplan import geometry as plan_geometry
+from cf2loc_jax.floorplan import rays
 from cf2loc_jax.synthetic import houses as H
 from cf2loc_jax.synthetic import render as R
 from cf2loc_jax.synthetic import writer as W
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.core.errors import InputError
 from cf2loc_jax.synthetic.poses import PoseConfig, sample_poses, valid_positions
 
 TINY = R.Camera(height_px=48, width_px=80)
@@ -75,11 +77,11 @@ def test_rooms_are_connected_through_doors(houses):
     """Every room reaches every other through door gaps in the rasterised map."""
     for h in houses[:5]:
         fp = h.floorplan
-        free = (F.render_gray(fp) == 255).astype(np.uint8)
+        free = (plan_geometry.render_gray(fp) == 255).astype(np.uint8)
         n, lab = cv2.connectedComponents(free, connectivity=4)
         inside = set()
         for p in fp.rooms:
-            rr, cc = np.nonzero(F.polygon_mask([p], fp.resolution, fp.height_px, fp.width_px) & (free > 0))
+            rr, cc = np.nonzero(plan_geometry.polygon_mask([p], fp.resolution, fp.height_px, fp.width_px) & (free > 0))
             inside.add(int(lab[rr[len(rr) // 2], cc[len(cc) // 2]]))
         assert len(inside) == 1 and 0 not in inside
 
@@ -87,11 +89,11 @@ def test_rooms_are_connected_through_doors(houses):
 def test_furniture_inside_rooms_and_off_the_map(houses):
     for h in houses[:5]:
         fp = h.floorplan
-        gray = F.render_gray(fp)
+        gray = plan_geometry.render_gray(fp)
         for box in h.furniture:
             assert any(np.all(H.point_in_polygon(box, p)) for p in fp.rooms)
             # Not on the floorplan: the map is white under the box (away from the walls).
-            inner = F.polygon_mask([box], fp.resolution, fp.height_px, fp.width_px)
+            inner = plan_geometry.polygon_mask([box], fp.resolution, fp.height_px, fp.width_px)
             inner = cv2.erode(inner.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
             assert inner.any() and np.all(gray[inner] == 255)
 
@@ -106,15 +108,15 @@ def test_house_dict_round_trip(houses):
     h = houses[0]
     back = H.House.from_dict(json.loads(json.dumps(h.to_dict())))
     np.testing.assert_allclose(back.furniture, h.furniture, atol=1e-5)
-    np.testing.assert_array_equal(F.render_gray(back.floorplan), F.render_gray(h.floorplan))
+    np.testing.assert_array_equal(plan_geometry.render_gray(back.floorplan), plan_geometry.render_gray(h.floorplan))
 
 
 def test_rect_union_outline():
     el = H.rect_union_outline(np.array([[0, 0, 4, 2], [0, 2, 2, 5]], float))
-    assert len(el) == 6 and abs(F.polygon_area(el)) == pytest.approx(14.0)
+    assert len(el) == 6 and abs(plan_geometry.polygon_area(el)) == pytest.approx(14.0)
     assert H.rect_union_outline(np.array([[0, 0, 1, 1], [2, 0, 3, 1]], float)) is None  # two pieces
     inset = H.inset_rectilinear(el, 0.1)  # [0.1, 3.9] x [0.1, 1.9] + [0.1, 1.9] x [1.9, 4.9]
-    assert abs(F.polygon_area(inset)) == pytest.approx(3.8 * 1.8 + 1.8 * 3.0)
+    assert abs(plan_geometry.polygon_area(inset)) == pytest.approx(3.8 * 1.8 + 1.8 * 3.0)
     assert np.all(H.point_in_polygon(np.array([[1.0, 1.0], [1.0, 4.0], [3.5, 1.0]]), inset))
     assert not np.any(H.point_in_polygon(np.array([[3.0, 3.0], [0.05, 1.0]]), inset))
 
@@ -163,7 +165,7 @@ def test_symmetric_pose_is_an_involution(houses):
         back = house.symmetric_pose(house.symmetric_pose(p))
         np.testing.assert_allclose(back[:, :2], p[:, :2], atol=1e-9)
         np.testing.assert_allclose(np.cos(back[:, 2] - p[:, 2]), 1.0, atol=1e-9)
-        assert np.all(F.free_mask(house.floorplan)[house.symmetric_pose(p)[:, 1].astype(int),
+        assert np.all(plan_geometry.free_mask(house.floorplan)[house.symmetric_pose(p)[:, 1].astype(int),
                                                    house.symmetric_pose(p)[:, 0].astype(int)])
     with pytest.raises(ValueError):
         next(h for h in houses if h.symmetry["kind"] == "none").symmetric_pose(p)
@@ -201,7 +203,7 @@ def test_render_user_floorplan_and_column_handedness():
     frame_cols = np.nonzero(frame.any(0))[0]
     assert frame_cols.size and frame_cols.mean() > 100
     # Geometry agrees with F3Loc's rays on the rasterised map.
-    d_map = rays.depth_columns(F.render_gray(fp), pose[None], fp.resolution)[0]
+    d_map = rays.depth_columns(plan_geometry.render_gray(fp), pose[None], fp.resolution)[0]
     assert np.median(np.abs(d_map - view.depth40)) < 0.015
 
 
@@ -251,7 +253,7 @@ def test_renderer_depth_matches_the_map(houses):
     for h in houses[:4]:
         geo = R.SceneGeometry(h)
         poses = sample_poses(geo, 6, np.random.default_rng(1))
-        d_map = rays.depth_columns(F.render_gray(h.floorplan), poses, h.floorplan.resolution)
+        d_map = rays.depth_columns(plan_geometry.render_gray(h.floorplan), poses, h.floorplan.resolution)
         errs.append(np.abs(np.stack([geo.columns(p)[0] for p in poses]) - d_map).ravel())
     e = np.concatenate(errs)
     assert np.mean(e <= 0.02) >= 0.88 and np.median(e) <= 0.015 and np.mean(e <= 0.1) >= 0.97
@@ -294,7 +296,7 @@ def test_scene_json_reproduces_the_rasters(dataset):
     for s in _scenes(dataset):
         d = dataset / s
         fp = F.Floorplan.from_json(d / "scene.json")
-        np.testing.assert_array_equal(F.render_gray(fp), cv2.imread(str(d / "map.png"), 0))
+        np.testing.assert_array_equal(plan_geometry.render_gray(fp), cv2.imread(str(d / "map.png"), 0))
         sem = F.read_floorplan_png(d / "floorplan_semantic.png", "rgb")
         np.testing.assert_array_equal(sem, F.render_semantic(fp))
         labels = F.semantic_labels(sem)
@@ -308,7 +310,7 @@ def test_poses_lie_in_free_space_clear_of_walls_and_furniture(dataset):
         d = dataset / s
         house = H.House.from_dict(json.loads((d / "scene.json").read_text()))
         ok = valid_positions(house, PoseConfig())
-        free = F.free_mask(house.floorplan)
+        free = plan_geometry.free_mask(house.floorplan)
         for x, y, *_ in np.loadtxt(d / "poses_map.txt"):
             assert free[int(y), int(x)] and ok[int(y), int(x)]
             p = np.array([[x, y]]) * 0.02

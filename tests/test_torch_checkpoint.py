@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cf2loc_jax import torch_checkpoint
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.weights import torch_checkpoint
+from cf2loc_jax.core.errors import InputError
 
 FIXTURE = Path(__file__).parent / "fixtures" / "tiny_torch.ckpt"
 

@@ -14,9 +14,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cf2loc_jax import evaluate, experiment, sharding, train
+from cf2loc_jax.core import sharding
+from cf2loc_jax.evaluation import evaluate
+from cf2loc_jax.models import experiment
+from cf2loc_jax.training import train
 from cf2loc_jax.data.pipeline import stage1_loader
-from cf2loc_jax.inference import SamplerConfig, query_keys
+from cf2loc_jax.localization.inference import SamplerConfig, query_keys
 from conftest import tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 
-from cf2loc_jax import viz
+from cf2loc_jax.evaluation import viz
 
 
 def test_marks_land_at_poses_and_photo_is_stacked(tmp_path):

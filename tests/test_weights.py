@@ -3,7 +3,7 @@
 tests/fixtures/official_keys.json holds the key names and shapes of the official
 ``PoseQueryDiffusionLocalizer`` state dicts at the official S3D (gray, legacy) and semantic
 (one-hot, metric) configs and of DA-V2's ``depth_anything_v2_vits.pth`` (written by
-bin/make_parity_fixtures from the official code).
+tools/make_parity_fixtures from the official code).
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ import jax
 import numpy as np
 import pytest
 
-from cf2loc_jax import weights
-from cf2loc_jax.encoders.vit import ViTConfig
-from cf2loc_jax.errors import InputError
-from cf2loc_jax.stage1 import Stage1Config
+from cf2loc_jax.weights import keys as weights
+from cf2loc_jax.models.encoders.vit import ViTConfig
+from cf2loc_jax.core.errors import InputError
+from cf2loc_jax.models.stage1 import Stage1Config
 
 KEYS = json.loads((Path(__file__).parent / "fixtures" / "official_keys.json").read_text())
 

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import yaml
 
-from cf2loc_jax import rays
+from cf2loc_jax.floorplan import rays
 from cf2loc_jax.data import prepare_zind as P
 from cf2loc_jax.data import zind as Z
 
@@ -253,7 +253,7 @@ def test_schema_wdo_triplets_pairs_and_errors(tmp_path):
 
 
 def test_map_has_a_gap_at_the_door_and_windows_in_the_semantic_map(tmp_path):
-    from cf2loc_jax import floorplan as fplan
+    from cf2loc_jax.floorplan import plan as fplan
     rooms = (np.array([[0, 0], [4, 0], [4, 3], [0, 3]], float),)
     geom = Z.FloorGeometry(rooms, ("",), doors=np.array([[[0.0, 1.0], [0.0, 2.0]]]),
                            openings=np.zeros((0, 2, 2)), windows=np.array([[[1.0, 0.0], [3.0, 0.0]]]),

@@ -9,7 +9,7 @@ import os
 import traceback
 
 from cf2loc_jax import bench
-from cf2loc_jax.errors import ArgumentParser, InputError, cli
+from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
 
 
 def _module(area: str):

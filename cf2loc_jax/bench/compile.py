@@ -81,7 +81,9 @@ def floorplan_picture() -> np.ndarray:
 def write_query(folder: Path, size: str) -> list[str]:
     """Write a random-weight two-stage run, a photo and a floorplan into ``folder``; the
     ``localize`` arguments for them."""
-    from cf2loc_jax import convert, experiment, viz
+    from cf2loc_jax.evaluation import viz
+    from cf2loc_jax.models import experiment
+    from cf2loc_jax.weights import convert
 
     s1, rc = throughput.config_dicts(size)
     rc.stage1_run = convert.STAGE1_SUBDIR

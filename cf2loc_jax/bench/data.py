@@ -23,7 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from cf2loc_jax import runtime
+from cf2loc_jax.core import runtime
 from cf2loc_jax.data import open_dataset
 from cf2loc_jax.data.config import DataConfig
 from cf2loc_jax.data.pipeline import BatchLoader

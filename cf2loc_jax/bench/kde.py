@@ -1,6 +1,6 @@
 """Latency of mode selection on one query's particles: the official top-k pick and mean-shift.
 
-``run(quick)`` jits both :func:`cf2loc_jax.kde.select_modes` methods at the paper's size
+``run(quick)`` jits both :func:`cf2loc_jax.models.kde.select_modes` methods at the paper's size
 (64 particles, bandwidths 0.75 m / 20°) and reports the median wall time of a call, plus the
 first call's compile time. ``python -m cf2loc_jax.bench.kde [--quick]`` prints the JSON.
 """
@@ -14,7 +14,7 @@ import time
 import jax
 import numpy as np
 
-from cf2loc_jax import kde
+from cf2loc_jax.models import kde
 
 NUM_PARTICLES = 64
 RESOLUTION = 0.02  # m/px (S3D)

@@ -3,7 +3,7 @@
 ``python -m cf2loc_jax.bench.kill_campaign --out DIR [--trials 4] [--kills 4] [--seed 0]``
 (``bin/kill_campaign``). Makes a tiny synthetic dataset, trains a tiny stage-1 config once
 without interruption (the reference), then per trial trains the same config in a fresh run
-directory, killing it ``--kills`` times at random phases and moments (:mod:`cf2loc_jax.faults`:
+directory, killing it ``--kills`` times at random phases and moments (:mod:`cf2loc_jax.core.faults`:
 inside a step, right after or during a checkpoint save, inside validation; at a phase's end, a
 random time into it, or a random time after it began) and resuming each time with the same
 command until it finishes. Each finished trial is compared with the reference, bitwise:
@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from cf2loc_jax import faults
-from cf2loc_jax.errors import ArgumentParser, cli
+from cf2loc_jax.core import faults
+from cf2loc_jax.core.errors import ArgumentParser, cli
 
 TMP_MARK = ".orbax-checkpoint-tmp"
 TIMING_KEYS = ("steps_per_sec",)  # differ between any two runs
@@ -98,7 +98,7 @@ def _restore(run: str, which: str, items: tuple[str, ...]) -> tuple[int, dict]:
     processes saved it (a two-process run compared with a one-process one)."""
     import orbax.checkpoint as ocp
 
-    from cf2loc_jax.checkpoints import local_target
+    from cf2loc_jax.weights.checkpoints import local_target
 
     path = os.path.abspath(os.path.join(run, "checkpoints", which))
     manager = ocp.CheckpointManager(path, options=ocp.CheckpointManagerOptions(create=False), item_names=items)

@@ -3,10 +3,10 @@
 Used only when torch is installed and ``$CF2LOC_OFFICIAL`` points at a checkout of
 CSU-HERO-Lab/CF2Loc (a work tree, or a git directory whose HEAD is exported to a temporary
 folder). The official modules import ``pytorch_lightning`` and ``torchvision``; the stand-ins
-and the seeded weight randomisation are those of ``bin/make_parity_fixtures`` (loaded from
+and the seeded weight randomisation are those of ``tools/make_parity_fixtures`` (loaded from
 that script, not copied). The model is the official S3D config
 (``configs/PoseQueryDiffusion_S3D.yaml``) with a random DINOv2 ViT-S; its state dict is
-converted with :func:`cf2loc_jax.weights.convert_stage1`, so both sides run the same weights.
+converted with :func:`cf2loc_jax.weights.keys.convert_stage1`, so both sides run the same weights.
 
 Timed pieces (batch 1, ``torch.inference_mode``), named like ours:
 
@@ -33,7 +33,7 @@ from typing import Callable
 import numpy as np
 
 ENV = "CF2LOC_OFFICIAL"
-FIXTURE_SCRIPT = Path(__file__).resolve().parents[2] / "bin" / "make_parity_fixtures"
+FIXTURE_SCRIPT = Path(__file__).resolve().parents[2] / "tools" / "make_parity_fixtures"
 OFFICIAL_CONFIG = "PoseQueryDiffusion_S3D.yaml"
 SEED = 20240607
 
@@ -52,7 +52,7 @@ def available() -> str | None:
 
 
 def _fixture_script() -> ModuleType:
-    """``bin/make_parity_fixtures`` as a module (its shims, source export and randomisation)."""
+    """``tools/make_parity_fixtures`` as a module (its shims, source export and randomisation)."""
     loader = importlib.machinery.SourceFileLoader("cf2loc_make_parity_fixtures", str(FIXTURE_SCRIPT))
     spec = importlib.util.spec_from_loader(loader.name, loader)
     module = importlib.util.module_from_spec(spec)

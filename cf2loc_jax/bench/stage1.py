@@ -12,7 +12,7 @@ median (and min) wall time of calls that block until the result is ready:
 
 - ``official_size``: ViT-S backbone at 364x644 (the 360x640 photo padded by the model),
   256x256 gray map, 64 particles, 10 DDIM steps, top-k KDE (the official S3D model).
-  Pieces of :func:`cf2loc_jax.inference.stage1_localize`: ``backbone`` (ViT patch tokens),
+  Pieces of :func:`cf2loc_jax.localization.inference.stage1_localize`: ``backbone`` (ViT patch tokens),
   ``image_rest`` (the image encoder after the backbone: resize, projection, mixer),
   ``map_encoder`` (ResNet trunk + map -> image attention), ``context`` (the per-block map
   keys/values), ``sampler`` (10 DDIM steps from the context and ``x_T``, decoded to pixels),
@@ -78,7 +78,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cf2loc_jax import runtime
+from cf2loc_jax.core import runtime
 
 ROOT = Path(__file__).resolve().parents[2]
 TARGET_SAMPLER_VS_OFFICIAL = 1.0 / 3.0
@@ -198,7 +198,8 @@ def random_like(shapes: Any, seed: int = SEED) -> Any:
 
 def query_inputs(config, seed: int = SEED) -> dict:
     """One query shaped like ``config``'s data: photo (normalised-like noise), map, size, key."""
-    from cf2loc_jax import experiment, inference
+    from cf2loc_jax.localization import inference
+    from cf2loc_jax.models import experiment
 
     batch = experiment.example_batch(config, 1)
     rng = np.random.default_rng(seed)
@@ -217,8 +218,10 @@ def our_pieces(config, variables=None, steps: tuple[int, ...] = (), only_end_to_
     import flax.linen as nn
     import jax
 
-    from cf2loc_jax import experiment, geometry, inference
-    from cf2loc_jax.stage1 import Stage1Model
+    from cf2loc_jax.core import geometry
+    from cf2loc_jax.localization import inference
+    from cf2loc_jax.models import experiment
+    from cf2loc_jax.models.stage1 import Stage1Model
 
     model = experiment.build_model(config)
     x = query_inputs(config)
@@ -310,7 +313,8 @@ def _rates(times_ms: list[float]) -> list[float]:
 
 def _official_variables(official, config):
     """Our variables from the official model's (randomised) state dict."""
-    from cf2loc_jax import experiment, weights
+    from cf2loc_jax.models import experiment
+    from cf2loc_jax.weights import keys as weights
 
     return weights.convert_stage1(official.state, experiment.model_config(config)).variables
 
@@ -319,7 +323,8 @@ def _parity(ours: dict, reference: dict) -> dict:
     """Max |ours - official| at full size for the same weights and initial noise."""
     import jax
 
-    from cf2loc_jax import geometry, inference
+    from cf2loc_jax.core import geometry
+    from cf2loc_jax.localization import inference
 
     model, v, x, enc = ours["model"], ours["variables"], ours["x"], ours["encoding"]
     backbone = ours["pieces"]["backbone"]()
@@ -342,7 +347,8 @@ def worker(quick: bool, settings: str = "tuned", only_main: bool = False) -> dic
     tuned = runtime.tune_allocator() if settings == "tuned" else False
     import jax
 
-    from cf2loc_jax import configlib, experiment
+    from cf2loc_jax.core import configlib
+    from cf2loc_jax.models import experiment
     from cf2loc_jax.bench import official_stage1
 
     jax.config.update("jax_enable_compilation_cache", False)
@@ -437,7 +443,8 @@ def memory_worker(config_name: str) -> dict:
     runtime.tune_allocator()
     import jax
 
-    from cf2loc_jax import configlib, experiment
+    from cf2loc_jax.core import configlib
+    from cf2loc_jax.models import experiment
 
     jax.config.update("jax_enable_compilation_cache", False)
     before = _peak_rss_mb()

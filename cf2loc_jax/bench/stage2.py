@@ -12,11 +12,11 @@ is 512x512 px (the stage-1 input resized 2x; ``wh`` as in ``bench.stage1``).
 
 Pieces, ours (each one jitted program, median and min of calls that block on the result):
 
-- ``stage1``: :func:`cf2loc_jax.inference.stage1_localize` (particles, modes, image tokens);
-- ``crop``: :func:`cf2loc_jax.inference.candidate_crops` (the official crop as a gather + two
+- ``stage1``: :func:`cf2loc_jax.localization.inference.stage1_localize` (particles, modes, image tokens);
+- ``crop``: :func:`cf2loc_jax.localization.inference.candidate_crops` (the official crop as a gather + two
   resampling matrices, on the device);
-- ``refiner``: :func:`cf2loc_jax.inference.refine` on that crop and the stage-1 image tokens;
-- ``end_to_end``: :func:`cf2loc_jax.inference.localize_two_stage` (one program, the image
+- ``refiner``: :func:`cf2loc_jax.localization.inference.refine` on that crop and the stage-1 image tokens;
+- ``end_to_end``: :func:`cf2loc_jax.localization.inference.localize_two_stage` (one program, the image
   encoded once and shared by both stages).
 
 The official pieces (:mod:`cf2loc_jax.bench.official_stage2`) are those of its evaluation
@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from cf2loc_jax import runtime
+from cf2loc_jax.core import runtime
 from cf2loc_jax.bench import stage1 as bench1
 
 TARGET_SPEEDUP = 2.5
@@ -71,7 +71,8 @@ HEADLINE = (
 
 def configs():
     """``(stage-1 config, refiner config, sampler)`` at the official size (S3D gray)."""
-    from cf2loc_jax import experiment, inference
+    from cf2loc_jax.localization import inference
+    from cf2loc_jax.models import experiment
 
     s1 = experiment.stage1_base()
     return s1, experiment.model_config(experiment.refiner_base()), inference.SamplerConfig.from_config(s1)
@@ -87,9 +88,10 @@ def our_pieces(s1_config, refiner_config, sampler, v1, vr, x: dict) -> dict[str,
     """The compiled pieces of the module docstring for the query ``x``."""
     import jax
 
-    from cf2loc_jax import experiment, inference
-    from cf2loc_jax.refiner import DenseRefiner
-    from cf2loc_jax.stage1 import Stage1Model
+    from cf2loc_jax.localization import inference
+    from cf2loc_jax.models import experiment
+    from cf2loc_jax.models.refiner import DenseRefiner
+    from cf2loc_jax.models.stage1 import Stage1Model
 
     stage1 = experiment.build_model(s1_config)
     refiner = DenseRefiner(refiner_config)
@@ -119,10 +121,11 @@ def our_pieces(s1_config, refiner_config, sampler, v1, vr, x: dict) -> dict[str,
 
 
 def two_stage(s1_config, refiner_config, sampler, v1, vr, x: dict) -> bench1.Compiled:
-    """:func:`cf2loc_jax.inference.localize_two_stage` compiled for the query ``x`` (the ViT's
+    """:func:`cf2loc_jax.localization.inference.localize_two_stage` compiled for the query ``x`` (the ViT's
     matmul precision is ``s1_config.precision``)."""
-    from cf2loc_jax import experiment, inference
-    from cf2loc_jax.refiner import DenseRefiner
+    from cf2loc_jax.localization import inference
+    from cf2loc_jax.models import experiment
+    from cf2loc_jax.models.refiner import DenseRefiner
 
     stage1, refiner = experiment.build_model(s1_config), DenseRefiner(refiner_config)
     res = float(x["resolution"][0])
@@ -156,8 +159,9 @@ def _variables(official, s1_config, refiner_config, x):
     import jax
     import jax.numpy as jnp
 
-    from cf2loc_jax import experiment, weights
-    from cf2loc_jax.refiner import DenseRefiner
+    from cf2loc_jax.models import experiment
+    from cf2loc_jax.weights import keys as weights
+    from cf2loc_jax.models.refiner import DenseRefiner
 
     if official is not None:
         v1 = weights.convert_stage1(official.state, experiment.model_config(s1_config)).variables
@@ -174,7 +178,7 @@ def _parity(pieces: dict, reference: dict) -> dict:
     """|ours - official| of the candidate and the final pose (px, rad) from the same noise."""
     import jax
 
-    from cf2loc_jax import geometry
+    from cf2loc_jax.core import geometry
 
     out = jax.device_get(pieces["end_to_end"]())
     ours_c, ours_p = np.asarray(out.coarse.modes[0]), np.asarray(out.fine.pose[0])
@@ -192,7 +196,7 @@ def worker(quick: bool) -> dict:
     tuned = runtime.tune_allocator()
     import jax
 
-    from cf2loc_jax import inference
+    from cf2loc_jax.localization import inference
     from cf2loc_jax.bench import official_stage1, official_stage2
 
     jax.config.update("jax_enable_compilation_cache", False)

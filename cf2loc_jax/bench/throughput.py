@@ -10,7 +10,7 @@ gray map, 64 particles, 10 DDIM steps, top-k KDE, K = 1 refined candidate, 5 m c
 full map 512x512 px), fp32, random weights, for a batch of B queries (the same photo and map,
 one key per query):
 
-- ``ours``: :func:`cf2loc_jax.inference.localize_two_stage` jitted for batch B, at B = 1, 2, 4,
+- ``ours``: :func:`cf2loc_jax.localization.inference.localize_two_stage` jitted for batch B, at B = 1, 2, 4,
   8, 16, 32; ``peak``: the batch with the most queries/s.
 - ``official``: :meth:`cf2loc_jax.bench.official_stage2.OfficialTwoStage.batched_query` (its
   eval loop's functions, batched where they take a batch) at B = 1, 8, 32;
@@ -46,7 +46,8 @@ from typing import Any
 
 import numpy as np
 
-from cf2loc_jax import bench, runtime
+from cf2loc_jax import bench
+from cf2loc_jax.core import runtime
 from cf2loc_jax.bench import stage1 as bench1
 from cf2loc_jax.bench import stage2 as bench2
 
@@ -81,7 +82,8 @@ HEADLINE = (
 def config_dicts(size: str):
     """``(stage-1 config, refiner config)`` (ConfigDicts) of ``size``: ``official`` (the S3D
     defaults, random ViT) or ``synthetic`` (``configs/synthetic.py`` and ``synthetic_refiner.py``)."""
-    from cf2loc_jax import configlib, experiment
+    from cf2loc_jax.core import configlib
+    from cf2loc_jax.models import experiment
 
     if size == "official":
         return experiment.stage1_base(), experiment.refiner_base()
@@ -90,7 +92,8 @@ def config_dicts(size: str):
 
 def typed_configs(size: str):
     """``(stage-1 config, RefinerConfig, SamplerConfig)`` of ``size`` (:func:`config_dicts`)."""
-    from cf2loc_jax import experiment, inference
+    from cf2loc_jax.localization import inference
+    from cf2loc_jax.models import experiment
 
     s1, r = config_dicts(size)
     return s1, experiment.model_config(r), inference.SamplerConfig.from_config(s1)
@@ -98,7 +101,7 @@ def typed_configs(size: str):
 
 def batch_inputs(config, batch: int) -> dict:
     """``bench.stage1.query_inputs`` repeated ``batch`` times, one key per query, and the full map."""
-    from cf2loc_jax import inference
+    from cf2loc_jax.localization import inference
 
     one = bench1.query_inputs(config)
     x = {k: np.repeat(one[k], batch, axis=0) for k in ("image", "floorplan", "wh", "resolution")}

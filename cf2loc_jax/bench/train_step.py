@@ -5,7 +5,7 @@
 cf2loc_jax.bench.train_step [--quick]`` prints the same JSON.
 
 - ``step``: ``configs/s3d.py`` at batch 8 (frozen random ViT-S at 364x644, 256x256 gray map,
-  8 training particles): our update step (:func:`cf2loc_jax.train.train_step`: loss, gradients,
+  8 training particles): our update step (:func:`cf2loc_jax.training.train.train_step`: loss, gradients,
   global-norm clipping, AdamW; the function ``train.jit_train_step`` jits, compiled here once
   for one device without donating the state, so that the timed program is the one whose
   ``costs`` are reported) against the official ``PoseQueryDiffusionLocalizer.training_step`` +
@@ -43,7 +43,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cf2loc_jax import bench, runtime
+from cf2loc_jax import bench
+from cf2loc_jax.core import runtime
 from cf2loc_jax.bench import stage1 as bench1
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -79,7 +80,7 @@ HEADLINE = (
 def load_config(batch: int, overrides: tuple[str, ...] = (), frozen: bool | None = None,
                 config_file: str = CONFIG_FILE):
     """``configs/CONFIG_FILE`` at ``batch`` with a random backbone (and ``overrides``)."""
-    from cf2loc_jax import configlib
+    from cf2loc_jax.core import configlib
 
     extra = () if frozen is None else (f"--config.model.freeze_image_backbone={str(frozen).lower()}",)
     return configlib.load(ROOT / "configs" / config_file, [
@@ -88,7 +89,7 @@ def load_config(batch: int, overrides: tuple[str, ...] = (), frozen: bool | None
 
 def host_batch(config, batch: int) -> dict:
     """A training batch of ``config``'s shapes: zeros, every pose at (100, 100) px of a 256 px map."""
-    from cf2loc_jax import experiment
+    from cf2loc_jax.models import experiment
 
     host = experiment.example_batch(config, batch)
     host["wh"][:], host["resolution"][:], host["pose"][:] = MAP_PX, RESOLUTION, POSE_PX
@@ -99,7 +100,8 @@ def _state(config):
     """``(model, state, tx, lr_fn)`` of a fresh stage-1 run of ``config``."""
     import jax
 
-    from cf2loc_jax import experiment, train
+    from cf2loc_jax.models import experiment
+    from cf2loc_jax.training import train
 
     model = experiment.build_model(config)
     state, tx = train.create_state(model, config, jax.random.PRNGKey(0), STEPS_PER_EPOCH)
@@ -108,12 +110,13 @@ def _state(config):
 
 
 def our_step(config, host: dict) -> tuple[Callable[[], Any], float]:
-    """Our jitted update step (:func:`cf2loc_jax.train.jit_train_step`, state donated) on the
+    """Our jitted update step (:func:`cf2loc_jax.training.train.jit_train_step`, state donated) on the
     fixed batch ``host``: a callable that runs one step (keeping the new state) and blocks, and
     the seconds of compile + first step."""
     import jax
 
-    from cf2loc_jax import sharding, train
+    from cf2loc_jax.core import sharding
+    from cf2loc_jax.training import train
 
     model, state, tx, lr_fn = _state(config)
     mesh = sharding.make_mesh(1)
@@ -152,8 +155,8 @@ def step_costs(batch: int, overrides: tuple[str, ...] = ()) -> tuple[dict, Calla
     new state) and blocks: the program whose costs are reported is the one that is timed."""
     import jax
 
-    from cf2loc_jax import train
-    from cf2loc_jax.stage1 import Stage1Model
+    from cf2loc_jax.training import train
+    from cf2loc_jax.models.stage1 import Stage1Model
 
     def summary(c: bench1.Compiled) -> dict:
         return dict(c.memory(), gflops=round(c.flops / 1e9, 3), compile_s=round(c.compile_s, 1))

@@ -19,7 +19,7 @@ from typing import Sequence
 
 from tqdm import tqdm
 
-from cf2loc_jax import errors, validate
+from cf2loc_jax.core import errors, validate
 from cf2loc_jax.data.layouts import (
     FrameDataset,
     Problem,
@@ -95,7 +95,7 @@ def check_dataset(
     """Scan a dataset and collect every problem (see the module docstring).
 
     Bad input that prevents any check (unknown layout, no root, no or invalid split file, an
-    unknown split) raises :class:`~cf2loc_jax.errors.InputError`.
+    unknown split) raises :class:`~cf2loc_jax.core.errors.InputError`.
     """
     spec = get_layout(layout)
     root = Path(root)

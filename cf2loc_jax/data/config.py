@@ -11,7 +11,7 @@ import dataclasses
 import math
 from typing import Any, Mapping
 
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.core.errors import InputError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

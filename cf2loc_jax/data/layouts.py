@@ -68,8 +68,9 @@ import numpy as np
 import yaml
 from PIL import Image
 
-from cf2loc_jax import floorplan, validate
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.core import validate
+from cf2loc_jax.floorplan import plan as floorplan
+from cf2loc_jax.core.errors import InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 TWO_PI = 2.0 * math.pi
@@ -579,7 +580,7 @@ class FrameDataset:
     def maps(self, scene_index: int, kind: str) -> np.ndarray | None:
         """A scene's map: ``"file"`` (the layout's map file as decoded: [H, W] or [H, W, 3]),
         ``"gray"`` ([H, W]), ``"semantic"`` (RGB colour map or ``None``), ``"labels"``
-        (:func:`cf2loc_jax.floorplan.semantic_labels` of the colour map, or ``None``)."""
+        (:func:`cf2loc_jax.floorplan.plan.semantic_labels` of the colour map, or ``None``)."""
         key = (scene_index, kind)
         if key in self._cache:
             self._cache.move_to_end(key)

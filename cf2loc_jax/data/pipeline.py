@@ -37,7 +37,7 @@ import numpy as np
 from cf2loc_jax.data.config import DataConfig
 from cf2loc_jax.data.layouts import FrameDataset
 from cf2loc_jax.data.transforms import Stage1Transform, Stage2Transform
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.core.errors import InputError
 
 STATE_FORMAT = "cf2loc-data-iterator"
 STATE_VERSION = 1

@@ -24,7 +24,7 @@ Differences from the official script, on purpose: the semantic map is written ne
 ``map.png`` (the official raw path writes none; its semantic config reads SemRayLoc's);
 walls are drawn through :mod:`cf2loc_jax.floorplan` and door gaps have the annotated width
 (the official 12-px carve widens each by ~12 cm); depth40 comes from
-:func:`cf2loc_jax.rays.depth_columns` (exact grid traversal; rays leaving the map read
+:func:`cf2loc_jax.floorplan.rays.depth_columns` (exact grid traversal; rays leaving the map read
 ``max_depth``); a missing or unreadable panorama is an error (the official skips it).
 SemRayLoc's ZInD maps (the source of the paper's data) differ again: no padding, truncated
 instead of rounded vertices, 10-px door/window strokes, unpadded ``scene_<tour>_<floor>`` names.
@@ -56,8 +56,10 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from cf2loc_jax import errors, rays, validate
-from cf2loc_jax import floorplan as fplan
+from cf2loc_jax.core import errors, validate
+from cf2loc_jax.floorplan import rays
+from cf2loc_jax.floorplan import plan as fplan
+from cf2loc_jax.floorplan import geometry as plan_geometry
 from cf2loc_jax.data import zind
 
 SPLITS = ("train", "val", "test")
@@ -358,7 +360,7 @@ def prepare(
         for msg in failed.values():
             print(f"error: {msg}", file=sys.stderr)
         raise errors.InputError(f"{len(failed)} tours failed (listed above); split.yaml not written")
-    fplan.write_text_atomic(out / "split.yaml", yaml.safe_dump(merge_splits(existing, scenes, out), sort_keys=False))
+    plan_geometry.write_text_atomic(out / "split.yaml", yaml.safe_dump(merge_splits(existing, scenes, out), sort_keys=False))
     return summary
 
 

@@ -19,10 +19,11 @@ import math
 import numpy as np
 from PIL import Image
 
-from cf2loc_jax import floorplan, geometry
+from cf2loc_jax.core import geometry
+from cf2loc_jax.floorplan import plan as floorplan
 from cf2loc_jax.data.config import DataConfig
 from cf2loc_jax.data.layouts import FrameDataset, Scene
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.core.errors import InputError
 
 UINT8_MAX = np.float32(255.0)
 

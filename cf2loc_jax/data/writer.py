@@ -19,7 +19,7 @@ import yaml
 from PIL import Image
 
 from cf2loc_jax.data.layouts import Layout, get_layout
-from cf2loc_jax.floorplan import write_text_atomic
+from cf2loc_jax.floorplan.geometry import write_text_atomic
 
 VIEWS_PER_PANORAMA = 4  # official ZInD prepare: yaw 0/90/180/270 -> "<pano>-<view>.jpg"
 

@@ -33,7 +33,7 @@ Coordinate frames and the mirror question (REFERENCE.md §2)
 (a vertical mirror of the true top view, the handedness of F3Loc's Structured3D maps) and the pose
 keeps the official ``theta``. In that frame ``theta`` *is* the heading ``(cos, sin)`` in
 ``(col, row)`` and the image's left edge looks along ``theta + fov/2``, exactly the internal
-convention of REFERENCE.md §1-2, so :func:`cf2loc_jax.rays.depth_columns` gives a depth40 that
+convention of REFERENCE.md §1-2, so :func:`cf2loc_jax.floorplan.rays.depth_columns` gives a depth40 that
 agrees with the panorama. Evidence on zillow/zind's ``sample_tour`` (32 panoramas, 128 views),
 prepared in both frames: depth40 against the depth of each panorama's own annotated layout
 (:func:`layout_depth_columns`) has a median absolute error of 0.050 m with ``row = -y`` (about
@@ -58,9 +58,11 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
-from cf2loc_jax import floorplan as fplan
-from cf2loc_jax import geometry as G
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.floorplan import plan as fplan
+
+from cf2loc_jax.floorplan import geometry as plan_geometry
+from cf2loc_jax.core import geometry as G
+from cf2loc_jax.core.errors import InputError
 
 FRAMES = ("consistent", "official")
 GEOMETRY_SOURCES = ("merger", "redraw")
@@ -305,7 +307,7 @@ def scaled_floors(tour: Tour) -> tuple[Floor, ...]:
 
 
 def _apply(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """:func:`cf2loc_jax.geometry.transform_points` for points of any leading shape ``[..., 2]``."""
+    """:func:`cf2loc_jax.core.geometry.transform_points` for points of any leading shape ``[..., 2]``."""
     pts = np.asarray(points, dtype=np.float64)
     return G.transform_points(pose, pts.reshape(-1, 2)).reshape(pts.shape)
 
@@ -421,7 +423,7 @@ def to_floorplan(
     padding_m: float = DEFAULT_PADDING_M,
     wall_thickness_m: float = DEFAULT_WALL_THICKNESS_M,
 ) -> tuple[fplan.Floorplan, np.ndarray]:
-    """The floor as a :class:`~cf2loc_jax.floorplan.Floorplan` and the cameras in map pixels ``[N, 2]``.
+    """The floor as a :class:`~cf2loc_jax.floorplan.plan.Floorplan` and the cameras in map pixels ``[N, 2]``.
 
     ``frame`` picks the map's ``y`` direction (module docstring). The raster spans the rooms and
     cameras plus ``padding_m`` on every side (``ceil(extent / res) + 1`` px, as the official
@@ -438,13 +440,13 @@ def to_floorplan(
     rooms = [r - lo for r in rooms]
     shift = lambda segs: np.asarray(segs).reshape(-1, 2, 2) * flip - lo  # noqa: E731
     walls = np.concatenate([np.stack([r, np.roll(r, -1, axis=0)], axis=1) for r in rooms])
-    walls = walls[np.linalg.norm(walls[:, 1] - walls[:, 0], axis=-1) > fplan.MIN_SEGMENT_M]
+    walls = walls[np.linalg.norm(walls[:, 1] - walls[:, 0], axis=-1) > plan_geometry.MIN_SEGMENT_M]
     doors, gaps = shift(geom.doors), shift(np.concatenate([geom.doors, geom.openings]))
     # Extend every gap by half the wall width at both ends: the drawn walls' round caps close
     # that much again.
     d = gaps[:, 1] - gaps[:, 0]
     n = np.linalg.norm(d, axis=-1, keepdims=True)
-    ok = n[:, 0] > fplan.MIN_SEGMENT_M
+    ok = n[:, 0] > plan_geometry.MIN_SEGMENT_M
     ext = np.where(ok[:, None], d / np.where(ok[:, None], n, 1.0), 0.0) * (wall_thickness_m / 2.0)
     gaps = np.stack([gaps[:, 0] - ext, gaps[:, 1] + ext], axis=1)[ok]
     cut = fplan.Floorplan(walls=walls, rooms=tuple(rooms), resolution=resolution, width_px=width,
@@ -460,10 +462,10 @@ def to_floorplan(
 
 
 def render_gray(fp: fplan.Floorplan) -> np.ndarray:
-    """``map.png``: :func:`cf2loc_jax.floorplan.render_gray`'s 1-px walls widened to
+    """``map.png``: :func:`cf2loc_jax.floorplan.plan.render_gray`'s 1-px walls widened to
     ``fp.wall_thickness`` (rounded up to an odd pixel count so they stay centred), as the official
     ZInD map draws its room outlines."""
-    gray = fplan.render_gray(fp)
+    gray = plan_geometry.render_gray(fp)
     k = int(math.ceil(fp.wall_thickness / fp.resolution - 1e-9)) | 1
     if k > 1:
         gray = cv2.erode(gray, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))

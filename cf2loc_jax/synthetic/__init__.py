@@ -1,7 +1,7 @@
 """The synthetic world: procedural houses, a renderer, and a writer in the S3D F3Loc layout.
 
 ``python -m cf2loc_jax.synthetic --out DIR --scenes N --views-per-scene M`` writes a dataset;
-:func:`render_view` renders photos in any :class:`~cf2loc_jax.floorplan.Floorplan`.
+:func:`render_view` renders photos in any :class:`~cf2loc_jax.floorplan.plan.Floorplan`.
 """
 
 from cf2loc_jax.synthetic.houses import PRESETS, House, HouseConfig, generate_house, house_from_floorplan

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 
-from cf2loc_jax import errors
+from cf2loc_jax.core import errors
 from cf2loc_jax.synthetic.houses import PRESETS
 from cf2loc_jax.synthetic.render import Camera
 from cf2loc_jax.synthetic.writer import S3D_TEST_FRACTION, S3D_VAL_FRACTION, DatasetSpec, plan_paths, write_dataset

@@ -22,8 +22,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from cf2loc_jax.floorplan import Floorplan, polygon_area
-from cf2loc_jax.errors import InputError
+from cf2loc_jax.floorplan.plan import Floorplan
+from cf2loc_jax.floorplan.geometry import polygon_area
+from cf2loc_jax.core.errors import InputError
 
 Range = tuple[float, float]
 

@@ -7,7 +7,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-from cf2loc_jax.floorplan import free_mask, polygon_mask
+from cf2loc_jax.floorplan.geometry import free_mask, polygon_mask
 from cf2loc_jax.synthetic.houses import House
 from cf2loc_jax.synthetic.render import SceneGeometry
 

@@ -18,7 +18,7 @@ reads the ray table of its azimuth. Per view:
 
 ``View.depth40`` is the floorplan depth of F3Loc (walls only, z-depth, columns uniform in pixel
 space, column 0 along ``theta + fov/2``) from the vector geometry the photo is rendered from;
-:func:`cf2loc_jax.rays.depth_columns` on the rasterised ``map.png`` (what the writer stores, as
+:func:`cf2loc_jax.floorplan.rays.depth_columns` on the rasterised ``map.png`` (what the writer stores, as
 F3Loc does) agrees with it to about half a pixel. The camera's handedness follows F3Loc/S3D: the
 map frame is read as a right-handed world (x east, y north), so the image's left edge looks
 along ``theta + fov/2``.
@@ -32,8 +32,9 @@ import math
 import cv2
 import numpy as np
 
-from cf2loc_jax import rays
-from cf2loc_jax.floorplan import LABEL_DOOR, LABEL_WALL, LABEL_WINDOW, Floorplan, opening_boxes, polygon_mask
+from cf2loc_jax.floorplan import rays
+from cf2loc_jax.floorplan.plan import LABEL_DOOR, LABEL_WALL, LABEL_WINDOW, Floorplan
+from cf2loc_jax.floorplan.geometry import opening_boxes, polygon_mask
 from cf2loc_jax.synthetic.houses import House, house_from_floorplan, point_in_polygon
 
 F32 = np.float32

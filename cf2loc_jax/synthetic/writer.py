@@ -34,9 +34,11 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from cf2loc_jax import rays, validate
-from cf2loc_jax.errors import InputError, InputErrors
-from cf2loc_jax.floorplan import Floorplan, render_gray, render_semantic
+from cf2loc_jax.core import validate
+from cf2loc_jax.floorplan import rays
+from cf2loc_jax.core.errors import InputError, InputErrors
+from cf2loc_jax.floorplan.plan import Floorplan, render_semantic
+from cf2loc_jax.floorplan.geometry import render_gray
 from cf2loc_jax.synthetic.houses import House, HouseConfig, generate_house, house_from_floorplan
 from cf2loc_jax.synthetic.poses import PoseConfig, sample_poses
 from cf2loc_jax.synthetic.render import Camera, SceneGeometry, ViewConfig, render_view

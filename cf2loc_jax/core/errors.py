@@ -1,0 +1,101 @@
+"""User-facing errors: one clear line naming the file and the problem, exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import sys
+from typing import Callable, Sequence, TypeVar
+
+F = TypeVar("F", bound=Callable[..., object])
+
+EXIT_BAD_INPUT = 2
+
+
+class InputError(Exception):
+    """Bad input from the user (a file, a flag, a config value).
+
+    The message is printed as one line; ``path`` (when known) is put in front of it.
+    """
+
+    def __init__(self, message: str, path: str | os.PathLike | None = None):
+        self.path = None if path is None else os.fspath(path)
+        self.message = _one_line(message)
+        super().__init__(f"{_one_line(self.path)}: {self.message}" if self.path else self.message)
+
+    def lines(self) -> list[str]:
+        """The problems, one line each (one here; several for :class:`InputErrors`)."""
+        return [str(self)]
+
+
+def _one_line(text: str) -> str:
+    """Line breaks inside user-supplied names (a key, a file name) never split a message."""
+    return text.replace("\r", "\\r").replace("\n", "\\n")
+
+
+class InputErrors(InputError):
+    """Several independent problems found at once (a checker that lists them all); the CLIs
+    print one line each. ``errors`` keeps them; ``message`` is their lines joined."""
+
+    def __init__(self, errors: Sequence[InputError]):
+        if not errors:
+            raise ValueError("InputErrors needs at least one error")
+        self.errors = tuple(errors)
+        super().__init__("")
+        self.message = "\n".join(str(e) for e in self.errors)  # one line per error (each one line)
+        self.args = (self.message,)
+
+    def lines(self) -> list[str]:
+        return [str(e) for e in self.errors]
+
+
+def cli(fn: F) -> F:
+    """Wrap a CLI ``main``: an :class:`InputError` becomes ``error: ...`` on stderr, exit 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except InputError as e:
+            for line in e.lines():
+                print(f"error: {line}", file=sys.stderr)
+            if sys._getframe(1).f_globals.get("__name__") == "__main__":  # called by the program (``python -m``)
+                _silence_stderr_for_shutdown()
+            sys.exit(EXIT_BAD_INPUT)
+        except KeyboardInterrupt:
+            print("interrupted", file=sys.stderr)
+            sys.exit(130)
+
+    return wrapper  # type: ignore[return-value]
+
+
+def _silence_stderr_for_shutdown() -> None:
+    """Nothing after the error line: a failed orbax restore leaves tensorstore reads that finish
+    during interpreter shutdown, where each prints a traceback no hook reliably covers. The line
+    is flushed, then stderr points at the null device; the exit itself (atexit handlers, pending
+    checkpoint saves) runs as usual. Only for a ``main`` run as the program, never for a caller
+    (a test) that imported it."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stderr.fileno())
+    except (OSError, ValueError, AttributeError):  # no file descriptor behind stderr
+        pass
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with a one-line error (``error: prog: message``) and exit code 2."""
+
+    def error(self, message: str):  # noqa: D102 - argparse API
+        print(f"error: {self.prog}: {message}", file=sys.stderr)
+        sys.exit(EXIT_BAD_INPUT)
+
+    def parse_with_overrides(self, argv: Sequence[str]) -> tuple[argparse.Namespace, list[str]]:
+        """``(args, overrides)``: the flags, and the ``--config.x=y`` overrides among the rest;
+        anything else is an unrecognised argument (one line, exit 2)."""
+        args, rest = self.parse_known_args(argv)
+        bad = [a for a in rest if not a.startswith("--config.")]
+        if bad:
+            self.error(f"unrecognized arguments: {' '.join(bad)}")
+        return args, rest

@@ -1,0 +1,535 @@
+"""Floorplan checker: every problem of a plan at once, and the safe repairs.
+
+``python -m cf2loc_jax.floorplan check PLAN.json [--fix --out FIXED.json]`` (the CLI is
+:func:`main`). :func:`find_problems` lists each problem as a :class:`Finding` with its kind, the
+place (metres, raster frame) and, where it applies, the distance to what it should touch;
+:meth:`cf2loc_jax.floorplan.plan.Floorplan.validate` raises the errors among them and logs the
+warnings. :func:`repair` applies the repairs that cannot change what the plan means:
+
+* dropping zero-length walls, doors and windows;
+* merging collinear door pieces (one opening drawn as two doors);
+* snapping a door end that misses its wall by at most ``CheckConfig.snap_m`` onto it;
+* cutting door gaps (:func:`cf2loc_jax.floorplan.plan.cut_door_gaps`): doors must be gaps in the walls.
+
+The four ways a door can fail to be "on a wall" are told apart: an end that overhangs the end of
+the wall it runs along (``end-overhang``) or stops short of the next wall (``end-short``), a door
+over an opening with no wall along it (``no-wall``), a door that covers the whole wall piece it
+lies on, so that cutting its gap leaves nothing to hold it (``covers-wall``), and a door beside
+the wall line (``off-wall-line``). Walls that run through a doorway (``wall-crosses-door``) and
+rooms smaller than ``CheckConfig.min_room_area_m2`` (``room-too-small``: label boxes are not free
+space) are errors; rooms open to the outside (``open-to-outside``: rays from them leave the plan)
+are warnings. Distances are compared with :data:`cf2loc_jax.floorplan.plan.ROUNDING_SLACK_M` of slack,
+so a plan exactly at a tolerance passes in memory and after the JSON's rounding alike.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from cf2loc_jax.core import errors
+from cf2loc_jax.floorplan import geometry as G
+
+if TYPE_CHECKING:
+    from cf2loc_jax.floorplan.plan import Floorplan
+
+ERROR, WARNING = "error", "warning"
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckConfig:
+    """Tolerances of the checker and the repairs (metres unless named otherwise)."""
+
+    min_room_area_m2: float = 1.0  # smaller rooms are label boxes, not space a camera stands in
+    parallel_deg: float = 5.0  # a door or window runs along a wall within this angle
+    end_tol_m: float = 0.02  # an end may miss its wall by max(this, end_tol_px) beyond half the
+    end_tol_px: float = 2.0  # wall thickness (the pre-existing "on a wall" tolerance)
+    snap_m: float = 0.15  # --fix snaps door ends that miss their wall by at most this much
+    near_m: float = 0.5  # a parallel wall this close makes a door "off the wall line" (else "no wall")
+    opening_min_m: float = 0.1  # an opening to the outside narrower than this is a raster artefact
+
+    def check(self) -> "CheckConfig":
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not (math.isfinite(v) and v >= 0):
+                raise errors.InputError(f"{f.name} must be a number >= 0, got {v}")
+        return self
+
+
+@dataclasses.dataclass(frozen=True)
+class Finding:
+    """One problem: ``kind`` (a short id), ``subject`` ("door 3"), ``at`` (metres) and
+    ``distance_m`` (to what it should touch, or how far it is off) where they apply; ``fix``
+    says what ``--fix`` does about it (``None``: it cannot)."""
+
+    kind: str
+    subject: str
+    message: str
+    at: tuple[float, float] | None = None
+    distance_m: float | None = None
+    severity: str = ERROR
+    fix: str | None = None
+
+    def text(self) -> str:
+        """``subject [at (x, y)]: message [kind; --fix ...]`` (no file, no severity)."""
+        where = f" at {_fmt(self.at)}" if self.at is not None else ""
+        tail = self.kind + (f"; --fix {self.fix}" if self.fix else "")
+        return f"{self.subject}{where}: {self.message} [{tail}]"
+
+    def line(self, path: str | os.PathLike | None = None) -> str:
+        head = f"{os.fspath(path)}: " if path is not None else ""
+        return f"{head}{self.severity}: {self.text()}"
+
+
+_fmt = G._fmt
+
+
+def _within(d: float, tol: float) -> bool:
+    return d <= tol + G.ROUNDING_SLACK_M
+
+
+def touch_tol(fp: Floorplan, cfg: CheckConfig) -> float:
+    """How far a door/window end or line may be from its wall: half the wall plus 2 px / 2 cm."""
+    return fp.wall_thickness / 2 + along_tol(fp, cfg)
+
+
+def along_tol(fp: Floorplan, cfg: CheckConfig) -> float:
+    """How far along the wall line an end may be off: ``max(end_tol_px px, end_tol_m)``."""
+    return max(cfg.end_tol_px * fp.resolution, cfg.end_tol_m)
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def _lengths(segs: np.ndarray) -> np.ndarray:
+    return np.hypot(*(segs[:, 1] - segs[:, 0]).T) if len(segs) else np.zeros(0)
+
+
+def _point_seg(p: np.ndarray, segs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distances ``[N]`` from ``p`` to each segment and the nearest points ``[N, 2]``."""
+    a, d = segs[:, 0], segs[:, 1] - segs[:, 0]
+    dd = np.einsum("ij,ij->i", d, d)
+    t = np.einsum("ij,ij->i", p - a, d) / np.where(dd > 0, dd, 1.0)
+    q = a + np.clip(np.where(dd > 0, t, 0.0), 0.0, 1.0)[:, None] * d
+    return np.hypot(*(p - q).T), q
+
+
+@dataclasses.dataclass(frozen=True)
+class _Along:
+    """Segments (walls) seen from one segment ``s`` (a door): unit direction ``u`` of ``s``,
+    its length, which walls are parallel, the larger distance of ``s``'s ends from each wall's
+    line, and each wall's extent ``[lo, hi]`` along ``s`` (metres from ``s[0]``)."""
+
+    u: np.ndarray
+    length: float
+    parallel: np.ndarray
+    offset: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def _along(s: np.ndarray, segs: np.ndarray, parallel_deg: float) -> _Along:
+    d = s[1] - s[0]
+    length = float(np.hypot(*d))
+    u = d / length
+    e = segs[:, 1] - segs[:, 0]
+    el = _lengths(segs)
+    eu = e / np.where(el > 0, el, 1.0)[:, None]
+    parallel = (el > 0) & (np.abs(G._cross(u[None], eu)) < math.sin(math.radians(parallel_deg)))
+    offset = np.maximum(np.abs(G._cross(eu, s[0] - segs[:, 0])), np.abs(G._cross(eu, s[1] - segs[:, 0])))
+    a, b = (segs[:, 0] - s[0]) @ u, (segs[:, 1] - s[0]) @ u
+    return _Along(u, length, parallel, offset, np.minimum(a, b), np.maximum(a, b))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Support:
+    """How a door/window ``s`` sits on the walls: ``on_line`` (parallel, on its line within the
+    tolerance, reaching it), ``covered`` (walls entirely under a door), and for each end the
+    distance to the nearest other wall, that wall (index into the walls given) and the point."""
+
+    rel: _Along
+    on_line: np.ndarray
+    covered: np.ndarray
+    end_d: tuple[float, float]
+    end_wall: tuple[int, int]
+    end_point: tuple[np.ndarray, np.ndarray]
+
+
+def _support(s: np.ndarray, walls: np.ndarray, tol: float, cfg: CheckConfig, door: bool) -> _Support:
+    rel = _along(s, walls, cfg.parallel_deg)
+    slack = G.ROUNDING_SLACK_M
+    reach = (rel.hi >= -tol - slack) & (rel.lo <= rel.length + tol + slack)
+    on_line = rel.parallel & (rel.offset <= tol + slack) & reach
+    # Walls that cutting the door's gap removes whole (cut_door_gaps' criterion).
+    overlap = np.minimum(rel.hi, rel.length) - np.maximum(rel.lo, 0.0)
+    m = G.MIN_SEGMENT_M + slack
+    covered = (on_line & (overlap > G.MIN_SEGMENT_M) & (rel.lo >= -m) & (rel.hi <= rel.length + m)) if door \
+        else np.zeros(len(walls), bool)
+    ds, ws, ps = [], [], []
+    for end in s:
+        dist, q = _point_seg(end, walls)
+        dist = np.where(covered, np.inf, dist)
+        j = int(np.argmin(dist)) if len(walls) else -1
+        ds.append(float(dist[j]) if j >= 0 else math.inf)
+        ws.append(j)
+        ps.append(q[j] if j >= 0 else end)
+    return _Support(rel, on_line, covered, (ds[0], ds[1]), (ws[0], ws[1]), (ps[0], ps[1]))
+
+
+def _snap_target(s: np.ndarray, sup: _Support, k: int) -> np.ndarray:
+    """End ``k`` of ``s`` moved along ``s`` to the foot of the nearest wall point."""
+    t = float((sup.end_point[k] - s[0]) @ sup.rel.u)
+    return s[0] + t * sup.rel.u
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def find_problems(fp: Floorplan, cfg: CheckConfig = CheckConfig()) -> list[Finding]:
+    """Every problem of ``fp`` (errors and warnings), in the order walls, doors, windows, rooms,
+    free space, openings to the outside."""
+    out: list[Finding] = []
+    res, t = fp.resolution, fp.wall_thickness
+    if not (math.isfinite(res) and res > 0):
+        return [Finding("resolution", "plan", f"resolution must be a positive number, got {res}")]
+    if not (math.isfinite(t) and 0 <= t <= max(fp.width_m, fp.height_m)):  # (1e300 would overflow the renderer)
+        return [Finding("wall-thickness", "plan", f"wall_thickness must be >= 0 and within the raster, got {t}")]
+    if not (1 <= fp.width_px <= G.MAX_RASTER_PX and 1 <= fp.height_px <= G.MAX_RASTER_PX):
+        # Everything else is measured against the raster: a resolution typo would flag it all.
+        return [Finding("raster-size", "plan", f"raster of {fp.width_px} x {fp.height_px} px is outside "
+                                               f"1..{G.MAX_RASTER_PX} px (resolution {res} m/px)")]
+    extent = np.array([fp.width_m, fp.height_m])
+    pts = np.concatenate([fp.walls.reshape(-1, 2), fp.doors.reshape(-1, 2), fp.windows.reshape(-1, 2)]
+                         + [r.reshape(-1, 2) for r in fp.rooms if r.ndim == 2 and r.shape[-1] == 2])
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) and not np.any(np.all((pts >= 0) & (pts <= extent), axis=1)):
+        # Nothing lies inside: one line about the raster (a typo), not one per wall.
+        hi = pts.max(axis=0)
+        return [Finding("raster-size", "plan", f"the geometry reaches {_fmt(hi)} m but the {fp.width_px} x "
+                        f"{fp.height_px} px raster at {res:g} m/px covers {extent[0]:.3f} x {extent[1]:.3f} m "
+                        "(a resolution or raster size typo?)", distance_m=float(np.max(hi - extent)))]
+    usable: dict[str, np.ndarray] = {}
+    all_finite = True
+    for kind, segs in (("wall", fp.walls), ("door", fp.doors), ("window", fp.windows)):
+        ok = np.ones(len(segs), bool)
+        for i, s in enumerate(segs):
+            if not np.all(np.isfinite(s)):
+                out.append(Finding("non-finite", f"{kind} {i}", "has a non-finite coordinate"))
+                ok[i] = all_finite = False
+                continue
+            length = float(np.hypot(*(s[1] - s[0])))
+            if length < G.MIN_SEGMENT_M:
+                out.append(Finding("zero-length", f"{kind} {i}", f"has zero length ({length:.2g} m)",
+                                   tuple(s[0]), length, fix="drops it"))
+                ok[i] = False
+                continue
+            over = float(max(np.max(-s), np.max(s - extent)))
+            if over > 0:
+                out.append(Finding("outside-raster", f"{kind} {i} {_fmt(s[0])}-{_fmt(s[1])}",
+                                   f"lies {over:.3f} m outside the {extent[0]:.2f} x {extent[1]:.2f} m raster",
+                                   distance_m=over))
+        usable[kind] = np.nonzero(ok)[0]
+    if len(fp.walls) == 0:
+        out.append(Finding("no-walls", "plan", "no walls"))
+    out += _opening_problems(fp, cfg, usable)
+    rooms_ok, room_findings = _room_problems(fp, cfg, extent)
+    out += room_findings
+    all_finite &= all(np.all(np.isfinite(r)) for r in fp.rooms)
+    if all_finite:
+        out += _free_space_problems(fp, cfg, rooms_ok)
+    return out
+
+
+def _room_name(fp: Floorplan, i: int) -> str:
+    label = fp.room_labels[i] if len(fp.room_labels) == len(fp.rooms) else ""
+    return f"room {i}" + (f" ({label})" if label else "")
+
+
+def _room_problems(fp: Floorplan, cfg: CheckConfig, extent: np.ndarray) -> tuple[list[int], list[Finding]]:
+    out: list[Finding] = []
+    if fp.room_labels and len(fp.room_labels) != len(fp.rooms):
+        out.append(Finding("room-labels", "plan", f"{len(fp.room_labels)} room labels for {len(fp.rooms)} rooms"))
+    if not fp.rooms:
+        out.append(Finding("no-rooms", "plan", "no free space: the floorplan has no rooms"))
+    good = []
+    for i, poly in enumerate(fp.rooms):
+        name = _room_name(fp, i)
+        if poly.ndim != 2 or poly.shape[0] < 3 or poly.shape[1] != 2:
+            out.append(Finding("room-vertices", name, "needs at least 3 vertices"))
+            continue
+        if not np.all(np.isfinite(poly)):
+            out.append(Finding("non-finite", name, "has a non-finite coordinate"))
+            continue
+        over = float(max(np.max(-poly), np.max(poly - extent)))
+        if over > 0:
+            out.append(Finding("outside-raster", name, f"lies {over:.3f} m outside the {extent[0]:.2f} x "
+                                                       f"{extent[1]:.2f} m raster", distance_m=over))
+        edges = np.hypot(*(np.roll(poly, -1, axis=0) - poly).T)
+        if np.any(edges < G.MIN_SEGMENT_M):
+            k = int(np.argmin(edges))
+            out.append(Finding("room-repeated-vertex", name, f"repeats vertex {k}", tuple(poly[k])))
+            continue
+        bad = G.polygon_self_intersection(poly)
+        if bad is not None:
+            out.append(Finding("room-self-intersecting", name, f"is self-intersecting (edges {bad[0]} and {bad[1]})",
+                               tuple(poly[bad[0]])))
+            continue
+        area = abs(G.polygon_area(poly))
+        centre = tuple(poly.mean(axis=0))
+        if area < 1e-6:
+            out.append(Finding("room-zero-area", name, "has zero area", centre))
+        elif area < cfg.min_room_area_m2:
+            out.append(Finding("room-too-small", name, f"has {area:.2f} m² of floor, below the "
+                               f"{cfg.min_room_area_m2:g} m² minimum (min_room_area_m2; a label box, not a room?)",
+                               centre))
+        else:
+            good.append(i)
+    return good, out
+
+
+def _opening_problems(fp: Floorplan, cfg: CheckConfig, usable: dict[str, np.ndarray]) -> list[Finding]:
+    """Doors and windows against the walls; walls against the doors."""
+    wi = usable["wall"]
+    walls = fp.walls[wi]
+    tol, along = touch_tol(fp, cfg), along_tol(fp, cfg)
+    out: list[Finding] = []
+    doors = fp.doors
+    # Collinear door pieces: one opening drawn as several doors.
+    inner: set[tuple[int, int]] = set()
+    di = usable["door"]
+    for a_pos, i in enumerate(di):
+        if len(di) <= a_pos + 1:
+            break
+        others = doors[di[a_pos + 1:]]
+        rel = _along(doors[i], others, cfg.parallel_deg)
+        gap = np.maximum(rel.lo - rel.length, -rel.hi)
+        for k in np.nonzero(rel.parallel & (rel.offset <= tol + G.ROUNDING_SLACK_M) & (gap <= tol))[0]:
+            j = int(di[a_pos + 1 + k])
+            g = max(float(gap[k]), 0.0)
+            out.append(Finding("split-door", f"doors {i} and {j}",
+                               f"are pieces of one opening on one line ({g:.3f} m apart)",
+                               tuple(doors[j][0]), g, fix="merges them"))
+            for m, n in ((i, j), (j, i)):
+                for e in (0, 1):
+                    if _within(G.point_segment_distance(doors[m][e], doors[n]), tol):
+                        inner.add((m, e))
+    for kind, idx in (("door", di), ("window", usable["window"])):
+        segs = doors if kind == "door" else fp.windows
+        for i in idx:
+            s = segs[i]
+            name = f"{kind} {i} {_fmt(s[0])}-{_fmt(s[1])}"
+            if len(walls) == 0:
+                continue
+            sup = _support(s, walls, tol, cfg, kind == "door")
+            bad = [k for k in (0, 1) if not _within(sup.end_d[k], tol) and (i, k) not in inner]
+            if kind == "door":
+                out += _crossings(i, s, sup, walls, wi, along, bad, tol)
+                if sup.covered.any():
+                    continue  # reported with the covered wall
+            if bad:
+                out.append(_not_on_wall(kind, name, s, sup, bad, wi, tol, cfg))
+    return out
+
+
+def _not_on_wall(kind: str, name: str, s: np.ndarray, sup: _Support, bad: list[int], wi: np.ndarray, tol: float,
+                 cfg: CheckConfig) -> Finding:
+    """Why a door/window whose ends ``bad`` touch no wall is not on one."""
+    rel = sup.rel
+    mid = tuple(0.5 * (s[0] + s[1]))
+    head = "is not on a wall: "
+    if not sup.on_line.any():
+        reach = (rel.hi >= -tol) & (rel.lo <= rel.length + tol)
+        near = rel.parallel & reach & (rel.offset <= cfg.near_m)
+        if near.any():
+            j = int(np.argmin(np.where(near, rel.offset, np.inf)))
+            return Finding("off-wall-line", name, head + f"it runs {rel.offset[j]:.3f} m off the line of wall "
+                           f"{wi[j]} (tolerance {tol:.3f} m)", mid, float(rel.offset[j]))
+        d = [sup.end_d[k] for k in (0, 1)]
+        return Finding("no-wall", name, head + "no wall runs along it (a door over an opening with no wall?); "
+                       f"its ends are {d[0]:.3f} m and {d[1]:.3f} m from the nearest wall "
+                       f"(tolerance {tol:.3f} m)", mid, max(d))
+    k = max(bad, key=lambda e: sup.end_d[e])
+    d, j, end = sup.end_d[k], int(wi[sup.end_wall[k]]), s[k]
+    # Overhang: the nearest wall point lies back inside the door (it is too long at this end);
+    # short: it lies beyond the end (the door stops before it reaches its wall).
+    t = float((sup.end_point[k] - s[0]) @ rel.u)
+    overhang = t < rel.length if k == 1 else t > 0
+    fix = f"snaps it onto wall {j}" if kind == "door" and _within(d, cfg.snap_m) else None
+    more = f" (and end {_fmt(s[1 - k])} {sup.end_d[1 - k]:.3f} m)" if len(bad) == 2 else ""
+    if overhang:
+        return Finding("end-overhang", name, head + f"its end {_fmt(end)} overhangs the end of wall {j} by "
+                       f"{d:.3f} m (tolerance {tol:.3f} m){more}", tuple(end), d, fix=fix)
+    return Finding("end-short", name, head + f"its end {_fmt(end)} stops {d:.3f} m short of wall {j} "
+                   f"(tolerance {tol:.3f} m){more}", tuple(end), d, fix=fix)
+
+
+def _crossings(i: int, s: np.ndarray, sup: _Support, walls: np.ndarray, wi: np.ndarray,
+               along: float, bad: list[int], tol: float) -> list[Finding]:
+    """Walls that run through door ``i``'s opening (doors must be gaps)."""
+    out = []
+    rel = sup.rel
+    name = f"door {i} {_fmt(s[0])}-{_fmt(s[1])}"
+    k = max(bad, key=lambda e: sup.end_d[e]) if bad else -1
+    for j in np.nonzero(sup.covered)[0]:
+        w = walls[j]
+        length = float(np.hypot(*(w[1] - w[0])))
+        alone = ""
+        if bad:
+            alone = (f"; once the gap is cut nothing holds the door: its end {_fmt(s[k])} is "
+                     f"{sup.end_d[k]:.3f} m from any other wall (tolerance {tol:.3f} m)")
+        out.append(Finding("covers-wall", f"wall {wi[j]}", f"lies entirely under {name} ({length:.3f} m; doors "
+                           f"must be gaps){alone}", tuple(0.5 * (w[0] + w[1])), sup.end_d[k] if bad else None,
+                           fix=None if bad else "removes it"))
+    overlap = np.minimum(rel.hi, rel.length) - np.maximum(rel.lo, 0.0)
+    for j in np.nonzero(sup.on_line & ~sup.covered & (overlap > along + G.ROUNDING_SLACK_M))[0]:
+        t0 = max(float(rel.lo[j]), 0.0)
+        at = s[0] + rel.u * (t0 + overlap[j] / 2)
+        out.append(Finding("wall-crosses-door", f"wall {wi[j]}", f"runs {overlap[j]:.3f} m through {name} "
+                           "(doors must be gaps in the walls)", tuple(at), float(overlap[j]), fix="cuts the gap"))
+    for j in np.nonzero(~rel.parallel)[0]:
+        w = walls[j]
+        if not G.segments_intersect(s, w):
+            continue
+        e = w[1] - w[0]
+        den = G._cross(rel.u, e)
+        if abs(den) < 1e-12:
+            continue
+        t = float(G._cross(w[0] - s[0], e) / den)
+        at = s[0] + t * rel.u
+        # An end that overhangs past this wall is reported as the overhang, not again as a crossing.
+        past = any(np.hypot(*(at - s[e])) <= sup.end_d[e] + tol for e in bad)
+        if along < t < rel.length - along and not past:
+            out.append(Finding("wall-crosses-door", f"wall {wi[j]}", f"crosses {name} {t:.3f} m from its end "
+                               "(doors must be gaps in the walls)", tuple(at), min(t, rel.length - t)))
+    return out
+
+
+def _free_space_problems(fp: Floorplan, cfg: CheckConfig, rooms_ok: list[int]) -> list[Finding]:
+    """No free space (an error) and rooms open to the outside (warnings)."""
+    gray = G.render_gray(fp)
+    room_px = G.polygon_mask([fp.rooms[i] for i in rooms_ok], fp.resolution, fp.height_px, fp.width_px)
+    free = room_px & (gray == 255)
+    if not free.any():
+        if not rooms_ok:
+            return []  # no rooms, or every room has its own error already
+        return [Finding("no-free-space", "plan", "no free space: the rooms cover no pixel that is not a wall")]
+    return _open_to_outside(fp, cfg, gray, room_px, rooms_ok)
+
+
+def _open_to_outside(fp: Floorplan, cfg: CheckConfig, gray: np.ndarray, room_px: np.ndarray,
+                     rooms_ok: list[int]) -> list[Finding]:
+    """Openings through which the white region of a room reaches the raster's border: rays cast
+    from the room through them leave the plan (and hit the range cap)."""
+    white = (gray == 255).astype(np.uint8)
+    _, comp = cv2.connectedComponents(white, connectivity=4)  # rays step 4-connected, like this fill
+    border = np.unique(np.concatenate([comp[0], comp[-1], comp[:, 0], comp[:, -1]]))
+    outside = np.isin(comp, border[border > 0])
+    leak_in, leak_out = outside & room_px, outside & ~room_px
+    if not leak_in.any():
+        return []
+    # The doorway: room pixels of a leaking region next to a non-room pixel of it.
+    nb = np.zeros_like(leak_out)
+    nb[1:] |= leak_out[:-1]
+    nb[:-1] |= leak_out[1:]
+    nb[:, 1:] |= leak_out[:, :-1]
+    nb[:, :-1] |= leak_out[:, 1:]
+    edge = (leak_in & nb).astype(np.uint8)
+    n, lab, stats, cent = cv2.connectedComponentsWithStats(edge, connectivity=8)
+    out = []
+    res = fp.resolution
+    for g in range(1, n):
+        size_m = max(stats[g, cv2.CC_STAT_WIDTH], stats[g, cv2.CC_STAT_HEIGHT]) * res
+        if size_m < cfg.opening_min_m:
+            continue
+        at = (cent[g] + 0.5) * res
+        rooms = [i for i in rooms_ok if G.polygon_mask([fp.rooms[i]], res, fp.height_px, fp.width_px)[lab == g].any()]
+        who = ", ".join(_room_name(fp, i) for i in rooms) or "a room"
+        out.append(Finding("open-to-outside", who, f"is open to the outside through a {size_m:.2f} m opening: "
+                           "rays through it leave the plan (an entrance or balcony left open, or a door that "
+                           "reaches into a wall's body?)", tuple(at), severity=WARNING))
+    return out
+
+
+# --------------------------------------------------------------------------- repairs
+
+
+def _drop_zero_length(fp: Floorplan, changes: list[str]) -> Floorplan:
+    kept = {}
+    for kind, name in (("wall", "walls"), ("door", "doors"), ("window", "windows")):
+        segs = getattr(fp, name)
+        zero = np.all(np.isfinite(segs), axis=(1, 2)) & (_lengths(segs) < G.MIN_SEGMENT_M)
+        for i in np.nonzero(zero)[0]:
+            changes.append(f"dropped zero-length {kind} {i} at {_fmt(segs[i][0])}")
+        kept[name] = segs[~zero].reshape(-1, 2, 2)
+    return dataclasses.replace(fp, **kept)
+
+
+def _merge_split_doors(fp: Floorplan, cfg: CheckConfig, changes: list[str]) -> Floorplan:
+    tol = touch_tol(fp, cfg)
+    doors = [d for d in fp.doors]
+    merged = True
+    while merged:
+        merged = False
+        for a in range(len(doors)):
+            for b in range(a + 1, len(doors)):
+                rel = _along(doors[a], np.asarray(doors[b])[None], cfg.parallel_deg)
+                gap = max(float(rel.lo[0]) - rel.length, -float(rel.hi[0]))
+                if rel.parallel[0] and rel.offset[0] <= tol + G.ROUNDING_SLACK_M and gap <= tol:
+                    lo, hi = min(0.0, float(rel.lo[0])), max(rel.length, float(rel.hi[0]))
+                    new = np.stack([doors[a][0] + lo * rel.u, doors[a][0] + hi * rel.u])
+                    changes.append(f"merged door pieces {_fmt(doors[a][0])}-{_fmt(doors[a][1])} and "
+                                   f"{_fmt(doors[b][0])}-{_fmt(doors[b][1])} into one {hi - lo:.3f} m door")
+                    doors[a] = new
+                    del doors[b]
+                    merged = True
+                    break
+            if merged:
+                break
+    return dataclasses.replace(fp, doors=np.asarray(doors).reshape(-1, 2, 2))
+
+
+def _snap_door_ends(fp: Floorplan, cfg: CheckConfig, changes: list[str]) -> Floorplan:
+    tol = touch_tol(fp, cfg)
+    ok = np.all(np.isfinite(fp.walls), axis=(1, 2)) & (_lengths(fp.walls) >= G.MIN_SEGMENT_M)
+    walls = fp.walls[ok]
+    wi = np.nonzero(ok)[0]
+    doors = np.array(fp.doors)
+    for i, s in enumerate(doors):
+        if len(walls) == 0 or not np.all(np.isfinite(s)) or np.hypot(*(s[1] - s[0])) < G.MIN_SEGMENT_M:
+            continue
+        sup = _support(s, walls, tol, cfg, door=True)
+        if not sup.on_line.any() or sup.covered.any():
+            continue  # off the line or over an opening: not an end to snap
+        new = s.copy()
+        for k in (0, 1):
+            if not _within(sup.end_d[k], tol) and _within(sup.end_d[k], cfg.snap_m):
+                new[k] = _snap_target(s, sup, k)
+        if np.array_equal(new, s) or np.hypot(*(new[1] - new[0])) < G.MIN_SEGMENT_M \
+                or float((new[1] - new[0]) @ sup.rel.u) <= 0:
+            continue
+        for k in (0, 1):
+            if not np.array_equal(new[k], s[k]):
+                changes.append(f"snapped door {i}'s end {_fmt(s[k])} to {_fmt(new[k])} "
+                               f"({np.hypot(*(new[k] - s[k])):.3f} m, onto wall {wi[sup.end_wall[k]]})")
+        doors[i] = new
+    return dataclasses.replace(fp, doors=doors)
+
+
+def repair(fp: Floorplan, cfg: CheckConfig = CheckConfig()) -> tuple[Floorplan, list[str]]:
+    """The plan with the safe repairs applied (module docstring) and a line per change."""
+    changes: list[str] = []
+    fp = _drop_zero_length(fp, changes)
+    fp = _merge_split_doors(fp, cfg, changes)
+    fp = _snap_door_ends(fp, cfg, changes)
+    fp, cut = G.cut_door_gaps(fp, touch_tol(fp, cfg), on_covered="remove")
+    return fp, changes + cut
+
+
+def rounded(fp: Floorplan) -> Floorplan:
+    """``fp`` as its JSON file will read back (coordinates rounded)."""
+    return type(fp).from_dict(fp.to_dict(), validate=False)
