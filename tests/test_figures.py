@@ -44,30 +44,97 @@ def test_cdf_staircase_is_monotone_reaches_one_and_equals_the_recalls():
     assert tx[-1] == plots.CDF_MAX_XY_M and ty[-1] == pytest.approx(0.9) and np.all(tx <= plots.CDF_MAX_XY_M)
 
 
-def test_nice_ticks_are_round_and_lie_in_the_range():
-    assert list(plots.nice_ticks(0.0, 1.0)) == [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
-    assert list(plots.nice_ticks(0.0, 3.0)) == [0.0, 1.0, 2.0, 3.0]
-    assert list(plots.nice_ticks(3.0, 47.0)) == [10.0, 20.0, 30.0, 40.0]
-    assert plots.nice_limit(43.0) == 50.0 and plots.nice_limit(0.7) == pytest.approx(0.8)
+def _rgb(path) -> np.ndarray:
+    return cv2.cvtColor(_png(path), cv2.COLOR_BGR2RGB)
+
+
+def _colour(hex_colour: str) -> np.ndarray:
+    return np.array([int(hex_colour[i:i + 2], 16) for i in (1, 3, 5)], np.float64)
+
+
+def _pixel_at(img: np.ndarray, ax, x: float, y: float) -> np.ndarray:
+    """The PNG's pixel under data point ``(x, y)`` of ``ax`` (display coordinates grow upwards)."""
+    px, py = ax.transData.transform((x, y))
+    return img[int(img.shape[0] - py), int(px)].astype(np.float64)
+
+
+def _near(pixel: np.ndarray, rgb: np.ndarray, tol: float = 12.0) -> bool:
+    return float(np.abs(pixel - rgb).max()) <= tol
+
+
+def _size(img: np.ndarray) -> tuple[int, int]:
+    return img.shape[1], img.shape[0]
+
+
+def test_line_chart_draws_each_series_and_its_band_where_the_data_are(tmp_path):
+    x = np.arange(11.0)
+    flat = plots.Series("flat", x, np.full(11, 30.0), lo=np.full(11, 20.0), hi=np.full(11, 40.0))
+    rising = plots.Series("rising", x, 5.0 * x, style="s--", color=plots.PALETTE[2])
+    fig = plots.line_chart(tmp_path / "c.png", [flat, rising], title="recall vs frame", x_label="frame index",
+                           y_label="recall (%)", y_limits=(0.0, 100.0))
+    img = _rgb(tmp_path / "c.png")
+    assert _size(img) == plots.CHART_SIZE_PX and not (tmp_path / "c.png.tmp").exists()
+    ax = fig.axes[0]
+    flat_line, dashed = ax.lines
+    assert flat_line.get_color() == plots.PALETTE[0] and len(ax.collections) == 1  # one band, the first's
+    assert np.array_equal(dashed.get_xydata(), np.stack([x, 5.0 * x], -1))
+    assert (dashed.get_linestyle(), dashed.get_marker()) == ("--", "s")
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["flat", "rising"]
+    assert ax.get_ylim() == (0.0, 100.0)
+    blue = _colour(plots.PALETTE[0])  # the first series' default colour
+    assert _near(_pixel_at(img, ax, 5.0, 30.0), blue)  # on the line
+    tint = 255.0 * (1 - plots.BAND_ALPHA) + blue * plots.BAND_ALPHA
+    assert _near(_pixel_at(img, ax, 5.0, 36.0), tint) and _near(_pixel_at(img, ax, 3.0, 24.0), tint)  # in its band
+    assert _near(_pixel_at(img, ax, 5.0, 45.0), np.full(3, 255.0))  # above the band: background
+    assert _near(_pixel_at(img, ax, 9.0, 45.0), _colour(plots.PALETTE[2]))  # the marker of the other at (9, 45)
+    with pytest.raises(ValueError, match="lo and hi"):
+        plots.Series("half", x, x, lo=x)
+    with pytest.raises(ValueError, match="length"):
+        plots.Series("short", x, x[:-1])
+
+
+def test_pngs_are_the_same_bytes_for_the_same_data(tmp_path):
+    series = [plots.Series("a", [1, 2, 5], [3.0, 1.0, 2.0], style="o-")]
+    for name in ("a.png", "b.png"):
+        plots.line_chart(tmp_path / name, series, title="t", x_label="x (°)", y_label="y", x_log=True,
+                         x_ticks=[1, 2, 5])
+    data = (tmp_path / "a.png").read_bytes()
+    assert data == (tmp_path / "b.png").read_bytes() and data.startswith(b"\x89PNG") and b"Matplotlib" not in data
 
 
 def test_figures_draw_every_curve_at_the_expected_size(tmp_path):
     rng = np.random.default_rng(0)
     curves = [(f"c{i}", rng.exponential(1.0, 40), rng.uniform(0, 180, 40)) for i in range(3)]
-    img = plots.error_cdf_figure(curves, metrics.DISTANCE_THRESHOLDS_M, (30.0,))
-    pw, ph = plots.CDF_PANEL_SIZE
-    assert img.shape == (ph + plots.LEGEND_ROW_PX + plots.CDF_LEGEND_ROW_H, 2 * pw, 3) and img.dtype == np.uint8
+    plots.error_cdf_figure(tmp_path / "cdf.png", curves, metrics.DISTANCE_THRESHOLDS_M, (30.0,))
+    img = _rgb(tmp_path / "cdf.png")
+    assert _size(img) == plots.CDF_SIZE_PX
     for i in range(3):
-        assert _has_colour(img, plots.PALETTE[i])
-    assert not _has_colour(img, plots.PALETTE[3], 1)  # no fourth curve
+        assert _has_colour(img, _colour(plots.PALETTE[i]))
+    assert not _has_colour(img, _colour(plots.PALETTE[3]), 1)  # no fourth curve
+    # One known curve: F = 0 below 1 m, 1/2 from 1 m, 1 from 2 m; heading errors 60 and 120 deg.
+    fig = plots.error_cdf_figure(tmp_path / "one.png", [("one", np.array([1.0, 2.0]), np.array([60.0, 120.0]))],
+                                 metrics.DISTANCE_THRESHOLDS_M, (30.0,))
+    img, blue = _rgb(tmp_path / "one.png"), _colour(plots.PALETTE[0])
+    xy_ax, theta_ax = fig.axes[:2]
+    assert _near(_pixel_at(img, xy_ax, 1.5, 0.5), blue) and not _near(_pixel_at(img, xy_ax, 0.5, 0.5), blue)
+    assert _near(_pixel_at(img, theta_ax, 90.0, 0.5), blue) and not _near(_pixel_at(img, theta_ax, 150.0, 0.5), blue)
+    assert xy_ax.lines[-1].get_xydata()[-1].tolist() == [plots.CDF_MAX_XY_M, 1.0]  # flat to the axis' end
+    thresholds = [ln.get_xdata()[0] for ln in xy_ax.lines if ln.get_color() == plots.THRESHOLD_LINE]
+    assert thresholds == list(metrics.DISTANCE_THRESHOLDS_M)
+    assert "(°)" in theta_ax.get_xlabel() and [t.get_text() for t in theta_ax.get_xticklabels()][-1] == "180"
     sweep = {"batch_size": 4, "rows": [{"steps": s, "count": 6, "coarse": {k: 10.0 * s for k, _ in figures.SWEEP_RECALLS},
                                         "stage1_ms": 2.0 * s, "total_ms": 2.0 * s} for s in (1, 2, 5)]}
-    img = plots.steps_sweep_figure(*figures.sweep_series(sweep))
-    assert img.shape == (plots.SWEEP_SIZE[1], plots.SWEEP_SIZE[0], 3)
-    assert all(_has_colour(img, plots.PALETTE[i]) for i in range(len(figures.SWEEP_RECALLS)))
-    assert _has_colour(img, plots.LATENCY)
+    fig = plots.steps_sweep_figure(tmp_path / "sweep.png", *figures.sweep_series(sweep))
+    img = _rgb(tmp_path / "sweep.png")
+    assert _size(img) == plots.SWEEP_SIZE_PX
+    assert all(_has_colour(img, _colour(plots.PALETTE[i])) for i in range(len(figures.SWEEP_RECALLS)))
+    assert _has_colour(img, _colour(plots.LATENCY))
+    recall_ax, latency_ax = fig.axes
+    assert [t.get_text() for t in recall_ax.get_xticklabels()] == ["1", "2", "5"]
+    assert recall_ax.lines[0].get_xydata().tolist() == [[1, 10.0], [2, 20.0], [5, 50.0]]
+    assert latency_ax.lines[0].get_xydata().tolist() == [[1, 2.0], [2, 4.0], [5, 10.0]]
     text = figures.write_steps_sweep(str(tmp_path), sweep)
-    assert _png(tmp_path / figures.SWEEP_FILE).shape == (plots.SWEEP_SIZE[1], plots.SWEEP_SIZE[0], 3)
+    assert _size(_png(tmp_path / figures.SWEEP_FILE)) == plots.SWEEP_SIZE_PX
     table = [line for line in text.splitlines() if line.startswith("| ") and line[2].isdigit()]
     assert [line.split(" | ")[0] for line in table] == ["| 1", "| 2", "| 5"]
     assert "refined" not in text and f"]({figures.SWEEP_FILE})" in text
@@ -102,9 +169,8 @@ def test_evaluate_writes_the_cdf_with_raymatching_and_the_steps_sweep(trained_ru
     evaluate.main(["--checkpoint", str(run), "--split", "test", "--out", str(out), "--no-progress",
                    "--compare", str(oracle), "--steps-sweep", f"{steps},1"])
     printed = capsys.readouterr().out
-    pw, ph = plots.CDF_PANEL_SIZE
-    assert _png(out / figures.CDF_FILE).shape == (ph + plots.LEGEND_ROW_PX + plots.CDF_LEGEND_ROW_H, 2 * pw, 3)
-    assert _png(out / figures.SWEEP_FILE).shape == (plots.SWEEP_SIZE[1], plots.SWEEP_SIZE[0], 3)
+    assert _size(_png(out / figures.CDF_FILE)) == plots.CDF_SIZE_PX
+    assert _size(_png(out / figures.SWEEP_FILE)) == plots.SWEEP_SIZE_PX
     results = (out / "results.md").read_text()
     assert results.startswith("# ") and f"]({figures.CDF_FILE})" in results and f"]({figures.SWEEP_FILE})" in results
     assert "## Error distribution" in printed and "## Recall vs DDIM steps" in printed

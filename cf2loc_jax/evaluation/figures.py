@@ -9,7 +9,7 @@
   ``--max-queries``). ``results.md`` gets the recalls read off the curves, one row per curve.
 * ``steps_sweep.png`` (``--steps-sweep 1,2,5,10,20``, the paper's Fig. 4): stage 1 (and the
   refiner of a refiner run) re-run at each number of DDIM steps on the same queries with the same
-  initial noise (each query's key), recall at 0.5 m, 1 m and 1 m + 30 deg and the median
+  initial noise (each query's key), recall at 0.5 m, 1 m and 1 m + 30° and the median
   per-query latency; a table in ``results.md`` and ``summary.json["steps_sweep"]``. The DDIM step
   count is static in the jitted sampler (:class:`cf2loc_jax.localization.inference.SamplerConfig` is the jit's
   cache key), so every step count compiles once; one untimed warm-up batch per step count keeps
@@ -27,7 +27,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from cf2loc_jax.core import validate
-from cf2loc_jax.evaluation import metrics, plots, viz
+from cf2loc_jax.evaluation import metrics, plots
 from cf2loc_jax.core.errors import InputError
 
 PREDICTIONS = "predictions.jsonl"
@@ -37,7 +37,7 @@ SWEEP_FILE = "steps_sweep.png"
 DEFAULT_SWEEP = "1,2,5,10,20"  # the paper's Fig. 4
 
 # What a sweep row records (the ``<=`` convention), in the order of the table's columns.
-SWEEP_RECALLS = (("recall_le_0.5m", "0.5 m"), ("recall_le_1m", "1 m"), ("recall_le_1m_30deg", "1 m + 30 deg"))
+SWEEP_RECALLS = (("recall_le_0.5m", "0.5 m"), ("recall_le_1m", "1 m"), ("recall_le_1m_30deg", "1 m + 30°"))
 
 LABELS = {
     "coarse": "CF2Loc coarse (stage 1)",
@@ -189,9 +189,8 @@ def write_error_cdf(out_dir: str, compare: Sequence[str] = ()) -> str:
     for o in others:
         same_queries(own, o)
     curves = labelled([own, *others])
-    img = plots.error_cdf_figure([(c.label, c.xy_m, c.theta_deg) for c in curves],
-                                 metrics.DISTANCE_THRESHOLDS_M, (metrics.JOINT_THRESHOLD[1],))
-    viz.write_png(os.path.join(out_dir, CDF_FILE), img)
+    plots.error_cdf_figure(os.path.join(out_dir, CDF_FILE), [(c.label, c.xy_m, c.theta_deg) for c in curves],
+                           metrics.DISTANCE_THRESHOLDS_M, (metrics.JOINT_THRESHOLD[1],))
     return cdf_section(curves, len(own.queries))
 
 
@@ -233,20 +232,19 @@ def steps_sweep(run_stage1, config, steps: Sequence[int], batch_size: int, max_q
 
 def sweep_series(sweep: dict) -> tuple[list[int], list[plots.Series], list[plots.Series]]:
     """The figure's lines: recall per threshold (final stage solid, coarse dashed when refined)
-    and latency (both stages solid, stage 1 dashed when refined), x = index of the step count."""
+    and latency (both stages solid, stage 1 dashed when refined), x = the step count."""
     rows = sweep["rows"]
     steps = [r["steps"] for r in rows]
-    x = np.arange(len(rows))
     two_stage = "refined" in rows[0]
     stages = ("refined", "coarse") if two_stage else ("coarse",)
-    recall = [plots.Series(f"{st} <= {name}", x, np.array([r[st][k] for r in rows]),
-                           plots.PALETTE[i % len(plots.PALETTE)], dashed=j > 0, marker="o")
+    recall = [plots.Series(f"{st} ≤ {name}", steps, [r[st][k] for r in rows], style="o--" if j else "o-",
+                           color=plots.PALETTE[i % len(plots.PALETTE)])
               for i, (k, name) in enumerate(SWEEP_RECALLS) for j, st in enumerate(stages)]
-    latency = [plots.Series("latency, both stages (ms)" if two_stage else "latency (ms)", x,
-                            np.array([r["total_ms"] for r in rows]), plots.LATENCY, marker="s")]
+    latency = [plots.Series("latency, both stages (ms)" if two_stage else "latency (ms)", steps,
+                            [r["total_ms"] for r in rows], style="s-", color=plots.LATENCY)]
     if two_stage:
-        latency.append(plots.Series("latency, stage 1 (ms)", x, np.array([r["stage1_ms"] for r in rows]),
-                                    plots.LATENCY, dashed=True, marker="s"))
+        latency.append(plots.Series("latency, stage 1 (ms)", steps, [r["stage1_ms"] for r in rows], style="s--",
+                                    color=plots.LATENCY))
     return steps, recall, latency
 
 
@@ -272,7 +270,7 @@ def sweep_section(sweep: dict) -> str:
 
 def write_steps_sweep(out_dir: str, sweep: dict) -> str:
     """Draw ``steps_sweep.png``; returns its ``results.md`` section."""
-    viz.write_png(os.path.join(out_dir, SWEEP_FILE), plots.steps_sweep_figure(*sweep_series(sweep)))
+    plots.steps_sweep_figure(os.path.join(out_dir, SWEEP_FILE), *sweep_series(sweep))
     return sweep_section(sweep)
 
 

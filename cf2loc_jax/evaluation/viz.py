@@ -16,6 +16,10 @@ PRED = (220, 20, 60)
 TRUE = (20, 160, 60)
 CROP = (150, 60, 200)
 REFINED = (255, 120, 180)
+CAPTION = (0, 0, 0)
+CAPTION_FONT = cv2.FONT_HERSHEY_SIMPLEX
+CAPTION_SCALE = 0.45
+CAPTION_THICKNESS = 1
 
 
 def _to_rgb(map_img: np.ndarray) -> np.ndarray:
@@ -84,6 +88,11 @@ def draw_localization(
         ph = cv2.resize(ph, (img.shape[1], max(1, round(ph.shape[0] * img.shape[1] / ph.shape[1]))), interpolation=cv2.INTER_AREA)
         img = np.concatenate([ph, np.full((4, img.shape[1], 3), 255, np.uint8), img], axis=0)
     return img
+
+
+def caption(img: np.ndarray, text: str, x: int, y: int) -> None:
+    """Write ``text`` into the picture ``img`` (in place), its baseline starting at pixel ``(x, y)``."""
+    cv2.putText(img, text, (x, y), CAPTION_FONT, CAPTION_SCALE, CAPTION, CAPTION_THICKNESS, cv2.LINE_AA)
 
 
 def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:

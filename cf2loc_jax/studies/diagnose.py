@@ -31,7 +31,7 @@ import numpy as np
 from flax import traverse_util
 
 from cf2loc_jax.core import geometry, runtime, validate
-from cf2loc_jax.evaluation import plots, viz
+from cf2loc_jax.evaluation import viz
 from cf2loc_jax.models import diffusion
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
 
@@ -151,7 +151,7 @@ def attention_panels(dataset, batch: dict, seen: dict[str, np.ndarray], count: i
                               (base.shape[1], base.shape[0]), interpolation=cv2.INTER_NEAREST)[..., None]
             red = np.array(viz.PRED, np.float32)
             panel = (base * (1 - 0.6 * heat) + red * 0.6 * heat).astype(np.uint8)
-            plots.text(panel, f"{b}, query {int(batch['frame_id'][i])}", 4, 14)
+            viz.caption(panel, f"{b}, query {int(batch['frame_id'][i])}", 4, 14)
             row += [panel, np.full((panel.shape[0], 4, 3), 255, np.uint8)]
         out += [np.concatenate(row[:-1], axis=1), np.full((4, sum(r.shape[1] for r in row[:-1]), 3), 255, np.uint8)]
     return out
