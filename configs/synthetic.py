@@ -2,14 +2,14 @@
 
 Same architecture family as the official model, scaled to a 2-core CPU and a quickstart within 20 minutes
 (1500 steps: ~9 min on the slower of our 2-core machines, an AMD EPYC; ~4.5 min on the Intel Xeon).
-Deviations from configs/s3d.py (each a config field, see README "Deviations"):
+Deviations from configs/s3d.py (each a config field, see docs/deviations.md):
 
 - image backbone: a small trainable CNN instead of the frozen DA-V2 ViT-S (no pretrained weights
   can be downloaded here), images 60x112 instead of 360x640 (the renderer writes 120x224, the
   pipeline downsizes), a 4x14 image-token grid;
 - depth head: the CNN learns from scratch, so an auxiliary L1 loss on depth40 (which every
   dataset layout carries) stands in for DA-V2's depth pretraining; measured on the synthetic
-  test split it roughly doubles coarse 1 m recall at this budget (README);
+  test split it roughly doubles coarse 1 m recall at this budget (recorded only here);
 - floorplan 64x64 (8x8 map tokens) and ResNet widths (32, 64) instead of 256x256 and (64, 128);
 - per-step cosine LR with warmup (few epochs);
 - model selection by validation 1 m + 30 deg recall on all validation photos (official: 1 m recall).
@@ -51,7 +51,7 @@ def get_config():
     c.train.val_batch_size = 16
     c.train.val_max_queries = 0  # all validation photos (128 at the quickstart size)
     # Ours: select by 1 m + 30 deg instead of the official 1 m recall. On ~100 validation photos the
-    # 1 m recall picked a step-500 model whose heading was mostly wrong (README).
+    # 1 m recall picked a step-500 model whose heading was mostly wrong (docs/results.md).
     c.train.best_metric = "recall_le_1m_30deg"
     c.eval.batch_size = 16
     return c

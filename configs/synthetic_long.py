@@ -1,5 +1,5 @@
 """The embedded default's stage 1 given about an hour of this 2-core CPU instead of ~6 minutes:
-how recall grows with the training budget (README "How recall grows with the budget").
+how recall grows with the training budget (docs/long_run.md).
 
 Same model and recipe as configs/synthetic.py, trained 6x longer (12,000 steps) on a 5x larger
 world (1,200 houses, 7,200 training photos, so that the longer run sees new photos rather than

@@ -1,16 +1,16 @@
 """The embedded default's stage 2: a CPU-sized dense refiner on the synthetic world
 (what bin/quickstart trains after configs/synthetic.py).
 
-Deviations from configs/s3d_refiner.py (config fields, README "Deviations"): crops resized to
+Deviations from configs/s3d_refiner.py (config fields, docs/deviations.md): crops resized to
 96x96 (12x12 tokens of 0.42 m) instead of 256x256, ResNet widths (32, 64) and one context block
 instead of two, a per-step cosine LR with warmup over a 600-step budget (about 4 minutes on the slower of our
 2-core machines, an AMD EPYC).
 The crop (5 m, oriented), the jitter, the losses and the model selection are the official ones.
-Beyond the paper (README): the refiner sees the 8 mean-shift modes of the particles (``modes``:
+Beyond the paper (docs/results.md): the refiner sees the 8 mean-shift modes of the particles (``modes``:
 mean_shift, k = 8; official: the top-density particle, k = 1) and the best-scored refined one wins.
 On the quickstart's 640 test photos this gave 23.3 % at 1 m against 17.0 % with the official K = 1
 (same run, 2026-12-21); ``evaluate --candidates 1 --modes top_k`` gives the official behaviour.
-Measured variants (README): 128 px crops with two context blocks cost 2.5x per step for no
+Measured variants (recorded only here): 128 px crops with two context blocks cost 2.5x per step for no
 gain at this budget; 3 m crops at 64 px, hard negatives (data.jitter_negative_p=0.3) and 2000
 steps at lr 1e-3 were within the noise.
 """

@@ -1,4 +1,5 @@
-"""The README's worked example ("Your own floorplans") runs as written, at tiny sizes, so it stays true."""
+"""The worked example of docs/usage.md ("Your own floorplans", linked from the README) runs as written,
+at tiny sizes, so it stays true."""
 
 import json
 import os
@@ -14,15 +15,16 @@ import pytest
 from cf2loc_jax.floorplan import plan as F
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DOC = os.path.join(ROOT, "docs", "usage.md")
 SECTION = "## Your own floorplans"
-# README value -> tiny test value; each must appear in the section (so the sizes stay in step).
+# Documented value -> tiny test value; each must appear in the section (so the sizes stay in step).
 TINY = {"--image-size 360 640": "--image-size 32 48", "--views-per-scene 20": "--views-per-scene 2"}
 
 
 def readme_commands() -> list[tuple[list[str], int]]:
     """``(argv, expected exit code)`` of every ``python -m cf2loc_jax...`` line of the section,
     continuations joined; a comment saying ``exit 2`` expects 2."""
-    text = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
+    text = open(DOC, encoding="utf-8").read()
     start = text.index(SECTION)
     end = text.find("\n## ", start + len(SECTION))
     section = text[start:end if end > 0 else None]
