@@ -5,6 +5,9 @@ files (every image is decoded; ``--quick`` reads headers only), truncated or non
 count mismatches between images, poses, depth rows (and semantic rays), depth rows whose width
 is not ``--num-rays``, poses outside the map or on a wall pixel (gray value < 128, the official
 ZInD ray-cast threshold; the ``wall`` class for colour maps), and split entries without a folder.
+A split whose folders hold ``odometry.txt`` is a sequence split (docs/sequences.md): every folder
+needs odometry with frames - 1 lines of finite numbers, a floorplan, and (with ground truth)
+frames in the free space and steps that do not cross a wall (:mod:`cf2loc_jax.data.sequences`).
 Prints one table row per finding; exit 0 when clean, 2 otherwise.
 """
 
@@ -30,6 +33,7 @@ from cf2loc_jax.data.layouts import (
     read_splits,
     scan_split,
 )
+from cf2loc_jax.data.sequences import ScannedSequence, is_sequence_folder, scan_sequences, sequence_problems
 
 DEFAULT_NUM_RAYS = 40
 
@@ -109,7 +113,13 @@ def check_dataset(
     pool = concurrent.futures.ThreadPoolExecutor(max(1, workers))
     try:
         for split in names:
-            scenes, missing, problems = scan_split(root, spec, split, split_path, resolution, bar)
+            sequences: dict[str, ScannedSequence] = {}
+            if any(is_sequence_folder(root / name) for name in defined.get(split, [])):
+                found_seqs, missing, problems = scan_sequences(root, spec, split, split_path, resolution, bar)
+                sequences = {s.scene.name: s for s in found_seqs}
+                scenes = [s.scene for s in found_seqs]
+            else:
+                scenes, missing, problems = scan_split(root, spec, split, split_path, resolution, bar)
             for name in missing:
                 report.rows.append((split, Problem(name, str(root / name), f"listed in {split_path.name} but the folder is missing")))
             report.rows += [(split, p) for p in problems]
@@ -130,6 +140,8 @@ def check_dataset(
                     found.append(Problem(scene.name, e.path or scene.map_path, e.message))
                 else:
                     found += pose_problems(scene, gray, labels, ds.maps(i, "file").ndim == 3)
+                    if scene.name in sequences:
+                        found += sequence_problems(sequences[scene.name], gray)
                 n = len(scene)
                 found += [p for p in pool.map(_verify_image, scene.image_paths, [scene.name] * n, [decode_images] * n) if p]
                 report.rows += [(split, p) for p in found]

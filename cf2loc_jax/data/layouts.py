@@ -70,6 +70,7 @@ from PIL import Image
 
 from cf2loc_jax.core import validate
 from cf2loc_jax.floorplan import plan as floorplan
+from cf2loc_jax.floorplan.geometry import render_gray
 from cf2loc_jax.core.errors import InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -327,7 +328,10 @@ def read_rgb(path: str | os.PathLike) -> np.ndarray:
 
 def read_map_file(path: str | os.PathLike) -> np.ndarray:
     """Decode a floorplan: uint8 ``[H, W]`` for single-channel files, ``[H, W, 3]`` RGB else
-    (16-bit scaled, transparency composited onto white)."""
+    (16-bit scaled, transparency composited onto white); a floorplan JSON
+    (docs/floorplan_schema.md) is rendered as its ``map.png`` at its own resolution."""
+    if os.fspath(path).lower().endswith(".json"):
+        return render_gray(floorplan.Floorplan.from_json(path))
     try:
         with Image.open(path) as im:
             im.load()
@@ -454,7 +458,8 @@ WALL_GRAY_BELOW = 128  # official prepare_zind ray cast: a pixel < 128 is a wall
 def pose_problems(scene: Scene, map_gray: np.ndarray | None, labels: np.ndarray | None,
                   colour_map: bool) -> list[Problem]:
     """Poses outside the map, or on a wall pixel (gray < 128; the wall class for colour maps).
-    With ``map_gray`` None only the map size (from the file header) is checked."""
+    With ``map_gray`` None only the map size (from the file header) is checked. A scene without
+    pose lines (a user's sequence without ground truth, :mod:`cf2loc_jax.data.sequences`) has none."""
     w, h = scene.map_wh if map_gray is None else map_gray.shape[::-1]
     pose_path = str(Path(scene.dir) / scene.layout.pose_file)
     found = []

@@ -582,6 +582,15 @@ def flood_free_space(gray: np.ndarray, true_px: np.ndarray) -> np.ndarray:
     return np.isin(comp, labels) if labels else gray == 255
 
 
+def room_free_space(gray: np.ndarray, rooms: np.ndarray) -> np.ndarray:
+    """bool ``[H, W]``: the white 4-connected regions of a gray map that hold a pixel of
+    ``rooms`` (bool ``[H, W]``, the plan's room interiors): the rooms and the door passages
+    between them, without the closed strips inside thick walls or the outside of the house."""
+    _, comp = cv2.connectedComponents((gray == 255).astype(np.uint8), connectivity=4)
+    labels = np.unique(comp[rooms & (comp > 0)])
+    return np.isin(comp, labels)
+
+
 def camera_free_space(gray: np.ndarray, resolution: float, true_px: np.ndarray,
                       plan_path: str | None = None) -> tuple[np.ndarray, str]:
     """bool ``[H, W]`` free space a camera may stand in on a dataset map, and where it came from.

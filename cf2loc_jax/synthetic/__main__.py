@@ -3,16 +3,21 @@
 ``--floorplan PLAN.json [PLAN2.json ... | DIR]`` renders your own plans instead of random houses:
 one scene per plan (``--scenes`` may be left out), split by plan (``--val-fraction 0
 --test-fraction 1`` makes a test set of them all).
+
+``--trajectories N --frames F`` also writes, per scene of ``--trajectory-splits``, N camera walks
+of F frames with their odometry under ``OUT/sequences/`` (docs/sequences.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 
 from cf2loc_jax.core import errors
 from cf2loc_jax.synthetic.houses import PRESETS
 from cf2loc_jax.synthetic.render import Camera
+from cf2loc_jax.synthetic.trajectories import OdometryNoise, TrajectoryConfig
 from cf2loc_jax.synthetic.writer import S3D_TEST_FRACTION, S3D_VAL_FRACTION, DatasetSpec, plan_paths, write_dataset
 
 
@@ -38,8 +43,39 @@ def build_parser() -> errors.ArgumentParser:
     p.add_argument("--fov", type=float, default=80.0, help="horizontal field of view in degrees")
     p.add_argument("--val-fraction", type=float, default=S3D_VAL_FRACTION)
     p.add_argument("--test-fraction", type=float, default=S3D_TEST_FRACTION)
+    t = p.add_argument_group("camera walks (docs/sequences.md)")
+    t.add_argument("--trajectories", type=int, default=0, metavar="N",
+                   help="camera walks per scene of --trajectory-splits, written to OUT/sequences (default 0: none)")
+    t.add_argument("--frames", type=int, default=TrajectoryConfig.frames, metavar="F", help="frames per walk")
+    t.add_argument("--trajectory-splits", default=",".join(TrajectoryConfig.splits), metavar="SPLITS",
+                   help="comma list of the splits whose scenes get walks (default %(default)s)")
+    t.add_argument("--step-m", type=float, nargs=2, default=TrajectoryConfig.step_m, metavar=("MIN", "MAX"),
+                   help="straight-line distance between consecutive frames, drawn uniformly (default 0.2 0.5)")
+    t.add_argument("--kidnap-share", type=float, default=0.0, metavar="P",
+                   help="share of the walks that jump to a random pose in another room mid-walk (default 0)")
+    noise = OdometryNoise()
+    t.add_argument("--odometry-translation-noise", type=float, nargs=2, metavar=("REL", "ABS_M"),
+                   default=(noise.trans_rel, noise.trans_abs_m),
+                   help="per-step sigma of dx and dy: REL * distance + ABS_M (default 0.05 0.01)")
+    t.add_argument("--odometry-rotation-noise", type=float, nargs=3, metavar=("REL", "PER_M", "ABS_DEG"),
+                   default=(noise.rot_rel, noise.rot_per_m, math.degrees(noise.rot_abs_rad)),
+                   help="per-step sigma of dtheta: REL * |dtheta| + PER_M (rad/m) * distance + ABS_DEG "
+                        "(default 0.05 0 1)")
+    t.add_argument("--odometry-bias", type=float, nargs=3, default=(0.0, 0.0, 0.0),
+                   metavar=("DX_M", "DY_M", "DTHETA_DEG"), help="constant error added to every step (default 0)")
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+def trajectories_from_args(a) -> TrajectoryConfig:
+    """The walk settings of the command line (checked by :meth:`TrajectoryConfig.check`)."""
+    (t_rel, t_abs), (r_rel, r_per_m, r_abs) = a.odometry_translation_noise, a.odometry_rotation_noise
+    bx, by, bt = a.odometry_bias
+    odometry = OdometryNoise(trans_rel=t_rel, trans_abs_m=t_abs, rot_rel=r_rel, rot_per_m=r_per_m,
+                             rot_abs_rad=math.radians(r_abs), bias=(bx, by, math.radians(bt)))
+    splits = tuple(s.strip() for s in a.trajectory_splits.split(","))
+    return TrajectoryConfig(walks=a.trajectories, frames=a.frames, splits=splits, step_m=tuple(a.step_m),
+                            kidnap_share=a.kidnap_share, odometry=odometry)
 
 
 def spec_from_args(a) -> DatasetSpec:
@@ -63,7 +99,8 @@ def spec_from_args(a) -> DatasetSpec:
         raise errors.InputError("--scenes is required (unless --floorplan gives the plans)")
     return DatasetSpec(scenes=len(plans) if a.scenes is None else a.scenes, views_per_scene=a.views_per_scene,
                        seed=a.seed, camera=camera, house=house, val_fraction=a.val_fraction,
-                       test_fraction=a.test_fraction, floorplans=plans).check()
+                       test_fraction=a.test_fraction, floorplans=plans,
+                       trajectories=trajectories_from_args(a)).check()
 
 
 @errors.cli
@@ -74,6 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     s = summary["splits"]
     print(f"wrote {summary['images']} images in {summary['scenes']} scenes to {summary['out']} "
           f"(train {s['train']}, val {s['val']}, test {s['test']})")
+    if summary["sequences"]:
+        print(f"wrote {summary['sequences']} camera walks ({summary['frames']} frames) to "
+              f"{summary['out']}/sequences")
     return 0
 
 

@@ -13,9 +13,15 @@
     OUT/scene_XXXXX/semantic40.txt  40 ray labels per image (1 wall, 2 door, 3 window)
     OUT/scene_XXXXX/scene.json      vector floorplan (schema of cf2loc_jax.floorplan) + furniture,
                                     materials, symmetry and per-view camera conditions
+    OUT/sequences/                  with --trajectories: camera walks, a dataset root of its own
+                                    (docs/sequences.md): split.yaml, one S3D scene folder per walk
+                                    (scene_XXXXX_tNN) plus odometry.txt and sequence.json
 
 Scene ``i`` is a pure function of (seed, i, settings): its random stream is
-``SeedSequence(seed, spawn_key=(i,))``, so the files are byte-identical for any ``--workers``.
+``SeedSequence(seed, spawn_key=(i,))``, so the files are byte-identical for any ``--workers``; walk
+``t`` of scene ``i`` draws from ``spawn_key=(i, WALK_STREAM, t)`` and its odometry noise from
+``(i, NOISE_STREAM, t)``, so walks leave the single views unchanged and a different noise leaves
+the walks unchanged.
 Everything is written into a temporary sibling folder that is renamed to ``OUT`` at the end.
 """
 
@@ -35,6 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from cf2loc_jax.core import validate
+from cf2loc_jax.data.sequences import ODOMETRY_FILE, ODOMETRY_HEADER, SEQUENCE_FILE, SEQUENCE_FORMAT
 from cf2loc_jax.floorplan import rays
 from cf2loc_jax.core.errors import InputError, InputErrors
 from cf2loc_jax.floorplan.plan import Floorplan, render_semantic
@@ -42,8 +49,13 @@ from cf2loc_jax.floorplan.geometry import render_gray
 from cf2loc_jax.synthetic.houses import House, HouseConfig, generate_house, house_from_floorplan
 from cf2loc_jax.synthetic.poses import PoseConfig, sample_poses
 from cf2loc_jax.synthetic.render import Camera, SceneGeometry, ViewConfig, render_view
+from cf2loc_jax.synthetic.trajectories import (
+    TrajectoryConfig, WalkSpace, render_walk, sample_walk, true_steps_m, walk_conditions,
+)
 
 SCENE_FORMAT = "cf2loc-synthetic-scene"
+SEQUENCES_DIR = "sequences"
+WALK_STREAM, NOISE_STREAM = 1, 2  # spawn-key tags of a walk's random streams
 # Structured3D's split: scenes 0-2999 train, 3000-3249 val, 3250-3499 test.
 S3D_VAL_FRACTION = 250 / 3500
 S3D_TEST_FRACTION = 250 / 3500
@@ -68,6 +80,7 @@ class DatasetSpec:
     val_fraction: float = S3D_VAL_FRACTION
     test_fraction: float = S3D_TEST_FRACTION
     floorplans: tuple[str, ...] = ()  # user floorplan JSONs: scene i is floorplans[i]
+    trajectories: TrajectoryConfig = TrajectoryConfig()  # camera walks (walks=0: none)
 
     def check(self) -> "DatasetSpec":
         if self.scenes < 1:
@@ -100,11 +113,18 @@ class DatasetSpec:
                              "(plans) or set those fractions to 0 (e.g. --val-fraction 0 --test-fraction 1 "
                              "for a test set)")
         self.house.check()
+        self.trajectories.check()
+        if self.trajectories.walks and not any(splits[k] for k in self.trajectories.splits):
+            raise InputError(f"--trajectory-splits {','.join(self.trajectories.splits)} hold no scene")
         load_floorplans(self.floorplans)
         return self
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """The settings as generator.json records them (without walks: as before walks existed)."""
+        d = dataclasses.asdict(self)
+        if not self.trajectories.walks:
+            del d["trajectories"]
+        return d
 
 
 def split_scenes(n: int, val_fraction: float, test_fraction: float) -> dict[str, list[str]]:
@@ -171,6 +191,12 @@ def make_scene(spec: DatasetSpec, index: int):
 
     With ``spec.floorplans`` scene ``index`` is the plan ``spec.floorplans[index]`` with random
     materials, furniture and views."""
+    house, _, poses, views, conds = _build_scene(spec, index)
+    return house, poses, views, conds
+
+
+def _build_scene(spec: DatasetSpec, index: int):
+    """:func:`make_scene` plus the compiled geometry (which the walks reuse)."""
     rng = scene_rng(spec.seed, index)
     if not spec.floorplans:
         house = generate_house(rng, spec.house)
@@ -181,16 +207,22 @@ def make_scene(spec: DatasetSpec, index: int):
     poses = sample_poses(geo, spec.views_per_scene, rng, spec.poses, spec.camera.fov_deg)
     conds = [spec.view.sample(rng) for _ in range(spec.views_per_scene)]
     views = [render_view(geo, p, spec.camera, c) for p, c in zip(poses, conds)]
-    full = np.concatenate([poses, [[c.roll, c.pitch] for c in conds]], axis=1)
-    return house, full, views, conds
+    return house, geo, _with_tilt(poses, conds), views, conds
+
+
+def _with_tilt(poses: np.ndarray, conds) -> np.ndarray:
+    """Poses ``[N, 3]`` -> ``[N, 5]`` with each view's roll and pitch (poses_map.txt's columns)."""
+    return np.concatenate([poses, [[c.roll, c.pitch] for c in conds]], axis=1)
 
 
 def _lines(rows: np.ndarray, fmt: str) -> str:
     return "".join(" ".join(format(v, fmt) for v in row) + "\n" for row in rows)
 
 
-def write_scene(folder: str, house: House, poses: np.ndarray, views, conds, spec: DatasetSpec, index: int) -> None:
-    """Write one scene folder (the folder must not exist yet)."""
+def write_scene(folder: str, house: House, poses: np.ndarray, views, conds, spec: DatasetSpec, index: int,
+                walk: int | None = None) -> np.ndarray:
+    """Write one scene folder (the folder must not exist yet); returns the poses ``[N, 3]`` as
+    written (rounded). ``walk``: the folder holds walk ``walk`` of scene ``index``."""
     os.makedirs(os.path.join(folder, "imgs"))
     for i, v in enumerate(views):
         if not cv2.imwrite(os.path.join(folder, "imgs", f"{i:03d}.png"), v.rgb[..., ::-1], PNG_PARAMS):
@@ -216,17 +248,76 @@ def write_scene(folder: str, house: House, poses: np.ndarray, views, conds, spec
     scene["generator"] = {"seed": spec.seed, "scene_index": index}
     if spec.floorplans:
         scene["generator"]["floorplan"] = spec.floorplans[index]
+    if walk is not None:
+        scene["generator"]["walk"] = walk
     with open(os.path.join(folder, "scene.json"), "w") as f:
         json.dump(scene, f, indent=1)
         f.write("\n")
+    return written
+
+
+def walk_rng(seed: int, index: int, walk: int, stream: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index, stream, walk)))
+
+
+def sequence_name(index: int, walk: int) -> str:
+    return f"{scene_name(index)}_t{walk:02d}"
+
+
+def write_walks(root: str, house: House, geo: SceneGeometry, spec: DatasetSpec, index: int, split: str,
+                first_ordinal: int) -> int:
+    """Render and write the walks of scene ``index`` into ``root/sequences``; returns the frames.
+    ``first_ordinal``: the dataset-wide number of its first walk (which walks jump)."""
+    cfg = spec.trajectories
+    space = WalkSpace(house, cfg)
+    res = house.floorplan.resolution
+    for t in range(cfg.walks):
+        rng = walk_rng(spec.seed, index, t, WALK_STREAM)
+        walk = sample_walk(space, cfg, cfg.kidnapped(first_ordinal + t), rng)
+        conds = walk_conditions(cfg, spec.view, rng)
+        views = render_walk(geo, walk, spec.camera, conds)
+        folder = os.path.join(root, SEQUENCES_DIR, sequence_name(index, t))
+        written = write_scene(folder, house, _with_tilt(walk.poses, conds), views, conds, spec, index, walk=t)
+        steps = true_steps_m(written, res, walk)
+        odometry = cfg.odometry.apply(steps, walk_rng(spec.seed, index, t, NOISE_STREAM))
+        with open(os.path.join(folder, ODOMETRY_FILE), "w") as f:
+            f.write(ODOMETRY_HEADER + _lines(odometry, ".9f"))
+        meta = {"format": SEQUENCE_FORMAT, "version": 1, "scene": scene_name(index), "split": split, "walk": t,
+                "frames": cfg.frames, "kidnap_frame": walk.kidnap_frame,
+                "odometry_noise": dataclasses.asdict(cfg.odometry), "step_m": list(cfg.step_m), "resolution": res,
+                "path_length_m": round(float(np.hypot(steps[:, 0], steps[:, 1]).sum()), 6), "seed": spec.seed}
+        with open(os.path.join(folder, SEQUENCE_FILE), "w") as f:
+            json.dump(meta, f, indent=1)
+            f.write("\n")
+    return cfg.walks * cfg.frames
 
 
 def _scene_job(args) -> int:
-    spec, index, root = args
+    spec, index, root, walks = args
     cv2.setNumThreads(1)
-    house, poses, views, conds = make_scene(spec, index)
+    house, geo, poses, views, conds = _build_scene(spec, index)
     write_scene(os.path.join(root, scene_name(index)), house, poses, views, conds, spec, index)
-    return len(views)
+    frames = write_walks(root, house, geo, spec, index, *walks) if walks else 0
+    return len(views) + frames
+
+
+def _write_split(path: str, splits: dict[str, list[str]]) -> None:
+    with open(path, "w") as f:
+        for name in ("train", "val", "test"):
+            f.write(f"{name}:\n" if splits[name] else f"{name}: []\n")
+            f.writelines(f"- {s}\n" for s in splits[name])
+
+
+def walk_plan(spec: DatasetSpec, splits: dict[str, list[str]]) -> dict[int, tuple[str, int]]:
+    """Scene index -> (its split, the dataset-wide number of its first walk), for the scenes that get walks."""
+    cfg = spec.trajectories
+    index = {scene_name(i): i for i in range(spec.scenes)}
+    plan: dict[int, tuple[str, int]] = {}
+    for split in ("train", "val", "test"):
+        if cfg.walks and split in cfg.splits:
+            for name in splits[split]:
+                plan[index[name]] = (split, len(plan) * cfg.walks)
+    return plan
 
 
 GENERATOR_FILE = "generator.json"
@@ -268,8 +359,11 @@ def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, o
     tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(os.path.abspath(out))}.tmp-", dir=parent)
     try:
         splits = split_scenes(spec.scenes, spec.val_fraction, spec.test_fraction)
-        jobs = [(spec, i, tmp) for i in range(spec.scenes)]
-        bar = tqdm(total=spec.scenes * spec.views_per_scene, unit="img", desc="synthetic", disable=not progress)
+        walks = walk_plan(spec, splits)
+        jobs = [(spec, i, tmp, walks.get(i)) for i in range(spec.scenes)]
+        n_frames = len(walks) * spec.trajectories.walks * spec.trajectories.frames
+        bar = tqdm(total=spec.scenes * spec.views_per_scene + n_frames, unit="img", desc="synthetic",
+                   disable=not progress)
         if workers == 1:
             for job in jobs:
                 bar.update(_scene_job(job))
@@ -282,10 +376,11 @@ def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, o
                 for n in pool.imap_unordered(_scene_job, jobs):
                     bar.update(n)
         bar.close()
-        with open(os.path.join(tmp, "split.yaml"), "w") as f:
-            for name in ("train", "val", "test"):
-                f.write(f"{name}:\n" if splits[name] else f"{name}: []\n")
-                f.writelines(f"- {s}\n" for s in splits[name])
+        _write_split(os.path.join(tmp, "split.yaml"), splits)
+        if walks:
+            _write_split(os.path.join(tmp, SEQUENCES_DIR, "split.yaml"),
+                         {k: [sequence_name(i, t) for i, (split, _) in walks.items() if split == k
+                              for t in range(spec.trajectories.walks)] for k in splits})
         with open(os.path.join(tmp, GENERATOR_FILE), "w") as f:
             json.dump({"format": GENERATOR_FORMAT, "version": 1, "spec": spec.to_dict()}, f, indent=1)
             f.write("\n")
@@ -297,5 +392,6 @@ def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, o
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return {"out": out, "scenes": spec.scenes, "images": spec.scenes * spec.views_per_scene,
-            "splits": {k: len(v) for k, v in splits.items()}}
+            "splits": {k: len(v) for k, v in splits.items()}, "sequences": len(walks) * spec.trajectories.walks,
+            "frames": n_frames}
 
