@@ -31,7 +31,7 @@ from cf2loc_jax.evaluation import viz
 from cf2loc_jax.floorplan import plan as floorplan
 from cf2loc_jax.floorplan import geometry as plan_geometry
 from cf2loc_jax.models import experiment
-from cf2loc_jax.data.layouts import gray_of, read_map_file, read_rgb
+from cf2loc_jax.data.layouts import gray_of, image_size, read_map_file, read_rgb
 from cf2loc_jax.data.transforms import floorplan_input, prepare_image
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
 from cf2loc_jax.models.refiner import check_crop_fits
@@ -71,6 +71,20 @@ def load_floorplan(path: str, resolution: float | None, representation: str) -> 
     if not (gray >= WALL_BELOW).any():
         raise InputError("no free space in the floorplan (every pixel is dark; free space must be light)", path)
     return gray, gray, res
+
+
+def check_true_pose(pose: list[float], floorplan_path: str, resolution: float | None) -> None:
+    """``--true-pose`` (pixels of the plan's raster at ``resolution``) must lie on the map; read
+    from the plan's JSON or the raster's header, before any model is loaded."""
+    if floorplan_path.lower().endswith(".json"):
+        fp = floorplan.Floorplan.from_json(floorplan_path)
+        fp = fp.with_resolution(resolution) if resolution else fp
+        w, h = fp.width_px, fp.height_px
+    else:
+        w, h = image_size(floorplan_path)
+    x, y = pose[0], pose[1]
+    if not (0 <= x < w and 0 <= y < h):
+        raise InputError(f"--true-pose ({x:g}, {y:g}) px lies outside the {w} x {h} px map", floorplan_path)
 
 
 MAP_FRAMES = ("dataset", "top-down")
@@ -178,6 +192,7 @@ def main(argv: list[str] | None = None) -> None:
         validate.positive(args.resolution, "--resolution")
     if args.true_pose:
         validate.finite_all(args.true_pose, "--true-pose")
+        check_true_pose(args.true_pose, args.floorplan, args.resolution)
     out = args.out or os.path.splitext(os.path.basename(args.image))[0] + "_localized.png"  # never into a dataset
     validate.output_file(out, "--out", inputs=(args.image, args.floorplan))
     result = localize(args.image, args.floorplan, args.checkpoint, args.resolution, args.seed, tuple(rest),

@@ -22,6 +22,7 @@ from PIL import Image
 
 from tests import torchsave
 
+MISSING_SCENE = "scene_gone"  # listed in a split.yaml, no folder
 # Folders nobody can create files in, root included (permission bits do not stop root; these do).
 UNWRITABLE = tuple(p for p in ("/proc", "/sys") if os.path.isdir(p))
 
@@ -97,8 +98,8 @@ def write_datasets(d: Path, good: Path) -> dict[str, Path]:
     """Broken copies of one scene of ``good`` (S3D layout): each has one problem."""
     out = {}
     for name in ("nan_pose", "short_depth", "extra_image", "pose_on_wall", "pose_outside", "broken_image",
-                 "outside_all_splits"):
-        splits = ("train",) if name == "outside_all_splits" else ("test",)
+                 "outside_all_splits", "missing_in_test", "missing_in_train"):
+        splits = ("train",) if name in ("outside_all_splits", "missing_in_train") else ("test",)
         scene = _one_scene_dataset(good, d / name, splits)
         out[name] = d / name
         if name == "nan_pose":
@@ -116,6 +117,8 @@ def write_datasets(d: Path, good: Path) -> dict[str, Path]:
             _edit_pose(scene, 0, -50.0, 10.0)
         elif name == "broken_image":
             (scene / "imgs" / "001.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+        elif name.startswith("missing_in_"):  # the split names a scene folder that does not exist
+            (d / name / "split.yaml").write_text(yaml.safe_dump({splits[0]: [scene.name, MISSING_SCENE]}))
     return out
 
 
@@ -167,6 +170,8 @@ def make_corpus(d: Path, dataset: Path, run: Path) -> list[Case]:
           for v in ("nan", "inf", "-0.02", "0")],
         *[Case(f"localize --true-pose {v}", *loc(photo, fmap, "--true-pose", "10", v, "0"), "--true-pose")
           for v in ("nan", "inf")],
+        *[Case(f"localize --true-pose {x} {y} outside the map", *loc(photo, fmap, "--true-pose", x, y, "0"),
+               "--true-pose") for x, y in (("1e9", "1e9"), ("-3", "10"))],
         Case("localize --out is the photo", *loc(photo, fmap, "--out", str(photo)), "--out"),
         Case("localize --out is the floorplan", *loc(photo, fmap, "--out", str(fmap)), "--out"),
         Case("localize --out is a folder", *loc(photo, fmap, "--out", str(user_dir)), "user_folder"),
@@ -188,8 +193,9 @@ def make_corpus(d: Path, dataset: Path, run: Path) -> list[Case]:
         Case("evaluate damaged run", "evaluate", ["--checkpoint", str(bad_run)], "no intact checkpoint"),
         *[Case(f"evaluate dataset {k}", "evaluate", [*c, "--root", str(p), "--split", "test", "--no-progress"],
                {"nan_pose": "poses_map.txt", "short_depth": "mismatched", "extra_image": "mismatched",
-                "pose_on_wall": "lies on a wall", "pose_outside": "outside the", "broken_image": "001.png"}[k])
-          for k, p in data.items() if k != "outside_all_splits"],
+                "pose_on_wall": "lies on a wall", "pose_outside": "outside the", "broken_image": "001.png",
+                "missing_in_test": MISSING_SCENE}[k])
+          for k, p in data.items() if k not in ("outside_all_splits", "missing_in_train")],
         # train
         Case("train --workdir a file", "train", ["--config", "configs/synthetic.py", "--workdir", str(a_file)],
              "a_file.txt"),
@@ -206,6 +212,9 @@ def make_corpus(d: Path, dataset: Path, run: Path) -> list[Case]:
         Case("train pose outside the map", "train",
              ["--config", "configs/synthetic.py", "--workdir", str(d / "new_run2"), "--no-progress",
               f"--config.dataset.root={data['outside_all_splits']}"], "outside the"),
+        Case("train split names a missing scene folder", "train",
+             ["--config", "configs/synthetic.py", "--workdir", str(d / "new_run3"), "--no-progress",
+              f"--config.dataset.root={data['missing_in_train']}"], MISSING_SCENE),
         # data.check
         *[Case(f"check --resolution {v}", "check", [str(dataset), "--layout", "s3d", "--resolution", v],
                "--resolution") for v in ("-1", "nan", "inf", "0")],
@@ -216,6 +225,8 @@ def make_corpus(d: Path, dataset: Path, run: Path) -> list[Case]:
              ["--out", str(user_dir), "--scenes", "20", "--views-per-scene", "1", "--overwrite"], "user_folder"),
         *[Case(f"synthetic --out unwritable {u}", "synthetic", ["--out", f"{u}/syn", "--scenes", "20",
                                                                 "--views-per-scene", "1"], u) for u in UNWRITABLE],
+        *[Case(f"synthetic --out {o!r}", "synthetic", ["--out", o, "--scenes", "1", "--views-per-scene", "1"], "--out")
+          for o in ("", ".", "/")],
         Case("synthetic --out a file", "synthetic", ["--out", str(a_file), "--scenes", "20", "--views-per-scene", "1"],
              "a_file.txt"),
         Case("synthetic --out under a file", "synthetic",
@@ -228,6 +239,10 @@ def make_corpus(d: Path, dataset: Path, run: Path) -> list[Case]:
         Case("prepare_zind raw missing", "prepare_zind", ["--raw", str(d / "nope"), "--out", str(d / "z")], "nope"),
         Case("prepare_zind --out under a file", "prepare_zind", ["--raw", str(d), "--out", str(a_file / "z")],
              "a_file.txt"),
+        Case("prepare_zind --out another dataset", "prepare_zind", ["--raw", str(d), "--out", str(dataset)],
+             "--out is another dataset"),
+        Case("prepare_zind --out a user folder", "prepare_zind", ["--raw", str(d), "--out", str(user_dir)],
+             "thesis.tex"),
         Case("prepare_zind --yaws nan", "prepare_zind", ["--raw", str(d), "--out", str(d / "z"), "--yaws", "nan"],
              "--yaws"),
         # convert

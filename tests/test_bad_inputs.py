@@ -115,3 +115,15 @@ def test_damaged_checkpoints_exit_2_without_shutdown_tracebacks(corpus):
     assert r.returncode == 2 and len(lines) == 1, r.stderr[-2000:]
     assert "no intact checkpoint" in lines[0] and "orbax cannot restore it" in lines[0]
     assert "Traceback" not in r.stderr and "Event loop is closed" not in r.stderr
+
+
+def test_picture_leaves_out_poses_off_the_map():
+    """A pose far outside the map (or not finite) draws nothing rather than overflowing OpenCV."""
+    from cf2loc_jax.evaluation import viz
+
+    base = np.full((40, 60), 255, np.uint8)
+    plain = viz.draw_localization(base, 0.02)
+    far = viz.draw_localization(base, 0.02, pose=np.array([1e9, 1e9, 0.0]), true_pose=np.array([np.nan, 3.0, 0.0]))
+    assert np.array_equal(far, plain)
+    near = viz.draw_localization(base, 0.02, pose=np.array([30.0, 20.0, 0.0]))
+    assert not np.array_equal(near, plain)

@@ -3,6 +3,7 @@ conventions checked against the official formulas; bad input gives one-line erro
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import pickle
@@ -248,7 +249,7 @@ def test_bad_scene_files_raise_one_line_error_naming_file_and_line(s3d_root, edi
     assert "\n" not in str(e.value)
 
 
-def test_bad_dataset_arguments(s3d_root, tmp_path):
+def test_bad_dataset_arguments(s3d_root, tmp_path, caplog):
     with pytest.raises(InputError, match="unknown layout 'structured3d'; expected one of s3d, gibson, zind, semrayloc"):
         L.open_dataset(s3d_root, "structured3d")
     with pytest.raises(InputError, match="split.yaml: split file not found"):
@@ -260,12 +261,31 @@ def test_bad_dataset_arguments(s3d_root, tmp_path):
     (s3d_root / "split.yaml").write_text("train: [scene_00000]\nval: [scene_00000]\n")
     with pytest.raises(InputError, match="scenes in both 'train' and 'val': scene_00000"):
         L.open_dataset(s3d_root, "s3d")
-    (s3d_root / "split.yaml").write_text("train: [scene_00000, scene_00001]\n")
-    with pytest.warns(RuntimeWarning, match="lists 1 scene folders missing .*scene_00001"):
-        assert len(L.open_dataset(s3d_root, "s3d")) == 6
+    # Listed folders that do not exist: one line naming them, unless the caller skips them.
+    (s3d_root / "split.yaml").write_text("train: [scene_00000, scene_00001, scene_00007]\n")
+    with pytest.raises(InputError, match=r"split.yaml: split 'train' lists 2 scene folders that do not exist "
+                                         r"under .*: scene_00001, scene_00007 .*skip_missing_scenes") as e:
+        L.open_dataset(s3d_root, "s3d")
+    assert "\n" not in str(e.value)
+    with caplog.at_level(logging.WARNING, logger="cf2loc_jax.data.layouts"):
+        assert len(L.open_dataset(s3d_root, "s3d", skip_missing=True)) == 6
+    assert any("skipped: scene_00001, scene_00007" in r.getMessage() for r in caplog.records)
     (s3d_root / "split.yaml").write_text("train: {a: 1\n")
     with pytest.raises(InputError, match="not valid YAML"):
         L.open_dataset(s3d_root, "s3d")
+
+
+def test_config_field_skips_missing_scene_folders(s3d_root):
+    from cf2loc_jax.core import configlib
+    from cf2loc_jax.models import experiment
+
+    (s3d_root / "split.yaml").write_text("train: [scene_00000, scene_00005]\n")
+    root = f"--config.dataset.root={s3d_root}"
+    strict = configlib.apply_overrides(experiment.stage1_base(), [root])
+    with pytest.raises(InputError, match="lists 1 scene folder that does not exist .*: scene_00005"):
+        experiment.open_split(strict, "train", progress=False)
+    skip = configlib.apply_overrides(experiment.stage1_base(), [root, "--config.dataset.skip_missing_scenes=true"])
+    assert len(experiment.open_split(skip, "train", progress=False)) == 6
 
 
 def test_semrayloc_split_file_outside_root(tmp_path, scene):
@@ -322,6 +342,11 @@ def test_check_table_rows(tmp_path, capsys):
     assert "outside the" in text and "lies on a wall pixel" in text and "cannot decode image" in text
     assert "folder is missing" in text and "truncated pose line" in text and "depth rows=7" in text
     assert "2 scenes, 12 frames indexed: 6 problems" in rows[-1]  # scenes 2 and 3 are unusable
+    # --skip-missing-scenes: the listed folder that does not exist is skipped, not a problem.
+    assert check.main([str(root), "--layout", "s3d", "--skip-missing-scenes"]) == 2
+    rows = capsys.readouterr().out.splitlines()
+    assert not any("folder is missing" in r for r in rows)
+    assert "(1 listed folders that do not exist skipped): 5 problems" in rows[-1]
     # --quick reads headers only: the corrupt PNG's header is still unreadable here.
     assert check.main([str(root), "--layout", "s3d", "--split", "val", "--quick"]) == 2
 

@@ -215,13 +215,20 @@ def test_cli_lists_every_problem_and_fix_writes_only_a_valid_plan(tmp_path):
     assert r.stderr.count("\n") == 1 and "open-to-outside" in r.stderr  # the entrance stays a warning
     F.Floorplan.from_json(out)  # the written plan loads
     assert _check(out).returncode == 0
-    # Problems --fix cannot repair: listed, exit 2, nothing written.
+    # A door 0.3 m beside its wall is past every safe repair: listed, exit 2, nothing written,
+    # and the repairs it would make are said as such.
     bad = tmp_path / "bad.json"
-    plan(doors=[DOOR, [[2.0, 1.0], [2.0, 1.8]]], rooms=(A, B, [[1.0, 1.0], [1.5, 1.0], [1.5, 1.5]])).to_json(bad)
-    r = _check(bad, "--fix", "--out", tmp_path / "never.json")
-    assert r.returncode == 2 and not (tmp_path / "never.json").exists()
-    assert r.stderr.count("\n") == 2 and "[no-wall]" in r.stderr and "[room-too-small]" in r.stderr
-    assert "nothing written" in r.stdout
+    plan(doors=[DOOR, [[4.81, 1.51], [4.81, 2.41]]], rooms=(A, B, [[1.0, 1.0], [1.5, 1.0], [1.5, 1.5]])).to_json(bad)
+    before = bad.read_bytes()
+    never = tmp_path / "never.json"
+    r = _check(bad, "--fix", "--out", never)
+    assert r.returncode == 2 and not never.exists()
+    assert r.stderr.count("\n") == 1 and "[off-wall-line]" in r.stderr  # the label box is dropped, the door is not
+    assert "would fix (not written): dropped room 2 from the rooms" in r.stdout
+    assert "nothing written, the plan is unchanged" in r.stdout
+    r = _check(bad, "--fix", "--keep-small-rooms", "--out", never)
+    assert r.returncode == 2 and r.stderr.count("\n") == 2 and "[room-too-small]" in r.stderr
+    assert _check(bad, "--fix", "--out", bad).returncode == 2 and bad.read_bytes() == before  # in place: untouched
     assert _check(bad, "--min-room-area", "0.1").stderr.count("\n") == 1
 
 
@@ -246,3 +253,213 @@ def test_cli_unreadable_plan_is_one_line(tmp_path):
     path.write_text(json.dumps({"resolution": 0.02, "rooms": []}))
     r = _check(path)
     assert r.returncode == 2 and "missing required key 'walls'" in r.stderr and r.stderr.count("\n") == 1
+
+
+# --------------------------------------------------------------------------- repairs of literal plans
+
+# Each room's outline as walls (a literal conversion): the wall between A and B is drawn twice,
+# and both copies run through the door.
+OUTLINES = [[A[i], A[(i + 1) % 4]] for i in range(4)] + [[B[i], B[(i + 1) % 4]] for i in range(4)]
+
+
+def _doorway_open(fp: F.Floorplan, door, margin: float = 0.1) -> bool:
+    """Whether map.png is white along the middle of ``door``: its gap is cut in every wall there."""
+    gray = plan_geometry.render_gray(fp)
+    d = np.asarray(door, float)
+    ts = np.linspace(margin, 1 - margin, 50)[:, None]
+    px = np.floor((d[0] + ts * (d[1] - d[0])) / fp.resolution).astype(int)
+    return bool((gray[px[:, 1], px[:, 0]] == 255).all())
+
+
+def test_fix_drops_small_rooms_from_the_rooms_and_keeps_their_walls():
+    box = [[1.0, 1.0], [1.5, 1.0], [1.5, 1.5], [1.0, 1.5]]  # a 0.25 m² label box drawn as a room
+    walls = [TOP, RIGHT, BOTTOM, LEFT] + MID + [[box[i], box[(i + 1) % 4]] for i in range(4)]
+    fp = plan(walls, rooms=(A, box, B), room_labels=("living", "label", "bed"))
+    (f,) = errors_of(fp)
+    assert f.kind == "room-too-small" and f.fix == "drops it from the rooms (its walls stay)"
+    fixed, changes = C.repair(fp)
+    assert len(changes) == 1 and changes[0].startswith("dropped room 1 (label) from the rooms: 0.25 m² of floor")
+    assert errors_of(fixed) == [] and fixed.room_labels == ("living", "bed")
+    np.testing.assert_array_equal(fixed.rooms[1], B)
+    np.testing.assert_array_equal(fixed.walls, fp.walls)  # the box's walls stay obstacles
+    keep = C.CheckConfig(keep_small_rooms=True)
+    kept, changes = C.repair(fp, keep)
+    assert changes == [] and len(kept.rooms) == 3
+    assert [(f.kind, f.fix) for f in errors_of(kept, keep)] == [("room-too-small", None)]
+
+
+def test_fix_cuts_every_wall_piece_under_a_door():
+    # Both outlines, a third copy in two collinear pieces that meet inside the doorway, and a
+    # fourth drawn 3 deg off the line (along the door within the checker's 5 deg).
+    pieces = [[[4.51, 0.51], [4.51, 2.0]], [[4.51, 2.0], [4.51, 3.51]]]
+    tilted = [[4.48, 1.3], [4.48 + 1.3 * np.tan(np.radians(3)), 2.6]]
+    fp = plan(OUTLINES + pieces + [tilted])
+    crossing = sorted(int(f.subject.split()[1]) for f in errors_of(fp))
+    assert crossing == [1, 7, 8, 9, 10] and {f.kind for f in errors_of(fp)} == {"wall-crosses-door"}
+    assert not _doorway_open(fp, DOOR)
+    fixed, changes = C.repair(fp)
+    assert errors_of(fixed) == [] and _doorway_open(fixed, DOOR)
+    cut = sorted(int(c.rsplit(" ", 1)[1]) for c in changes if c.startswith("cut door 0's gap"))
+    assert cut == crossing
+    again, more = C.repair(fixed)  # nothing left to cut
+    assert more == [] and len(again.walls) == len(fixed.walls)
+
+
+def test_fix_moves_a_door_onto_its_wall_line_only_when_that_is_clear():
+    fp = plan(OUTLINES, doors=[[[4.59, 1.51], [4.59, 2.41]]])  # 8 cm beside the (doubled) wall line
+    (f,) = errors_of(fp)
+    assert f.kind == "off-wall-line" and f.fix == "moves it 0.080 m onto the line"
+    fixed, changes = C.repair(fp)
+    assert changes[0] == "moved door 0 (4.590, 1.510)-(4.590, 2.410) 0.080 m across its line onto walls 1, 7"
+    np.testing.assert_allclose(fixed.doors[0][:, 0], 4.51)
+    assert errors_of(fixed) == [] and _doorway_open(fixed, DOOR)
+    # 0.3 m beside its wall: past the 0.15 m snap, nothing moves.
+    far = plan(OUTLINES, doors=[[[4.81, 1.51], [4.81, 2.41]]])
+    assert [(f.kind, f.fix) for f in errors_of(far)] == [("off-wall-line", None)]
+    assert not any(c.startswith("moved") for c in C.repair(far)[1])
+    # Between two wall lines 16 cm apart: which one is meant is not clear, nothing moves.
+    b2 = [[x + 0.16 if x == 4.51 else x, y] for x, y in B]
+    two = plan([[A[i], A[(i + 1) % 4]] for i in range(4)] + [[b2[i], b2[(i + 1) % 4]] for i in range(4)],
+               doors=[[[4.59, 1.51], [4.59, 2.41]]], rooms=(A, b2))
+    assert [(f.kind, f.fix) for f in errors_of(two)] == [("off-wall-line", None)]
+
+
+def test_a_wall_beside_the_door_line_is_found_and_the_door_centred():
+    t = 0.12  # faces at 4.45 and 4.57, the door drawn 5 cm off the centre line, 0.11 m from one face
+    a = [[0.51, 0.51], [4.45, 0.51], [4.45, 3.51], [0.51, 3.51]]
+    b = [[4.57, 0.51], [7.51, 0.51], [7.51, 3.51], [4.57, 3.51]]
+    walls = [[r[i], r[(i + 1) % 4]] for r in (a, b) for i in range(4)]
+    fp = plan(walls, doors=[[[4.46, 1.51], [4.46, 2.41]]], rooms=(a, b), wall_thickness=t)
+    found = {f.kind: f for f in errors_of(fp)}
+    assert sorted(found) == ["wall-beside-door", "wall-crosses-door"]
+    beside = found["wall-beside-door"]
+    assert beside.subject == "wall 7" and beside.distance_m == pytest.approx(0.11)
+    assert beside.fix == "moves the door 0.050 m onto the middle of its walls"
+    fixed, changes = C.repair(fp)
+    assert changes[0].startswith("moved door 0 (4.460, 1.510)-(4.460, 2.410) 0.050 m across its line onto walls 1, 7")
+    np.testing.assert_allclose(fixed.doors[0][:, 0], 4.51)
+    assert errors_of(fixed) == [] and _doorway_open(fixed, fixed.doors[0])
+    assert sum(c.startswith("closed the 0.120 m wall body") for c in changes) == 2
+
+
+def test_fix_trims_a_door_drawn_past_the_corner():
+    # A on the left; C and D on the right, split at y = 2.01; the door from A to D starts 6 cm
+    # up in C's side, across the wall between C and D.
+    c = [[4.51, 0.51], [7.51, 0.51], [7.51, 2.01], [4.51, 2.01]]
+    d = [[4.51, 2.01], [7.51, 2.01], [7.51, 3.51], [4.51, 3.51]]
+    walls = [[r[i], r[(i + 1) % 4]] for r in (A, c, d) for i in range(4)]
+    fp = plan(walls, doors=[[[4.51, 1.95], [4.51, 2.85]]], rooms=(A, c, d))
+    across = [f for f in errors_of(fp) if "crosses door 0" in f.message]
+    assert {f.subject for f in across} == {"wall 6", "wall 8"}  # C's bottom and D's top edge
+    assert all(f.fix == "trims the door's end to it" and f.distance_m == pytest.approx(0.06) for f in across)
+    fixed, changes = C.repair(fp)
+    assert changes[0].startswith("trimmed door 0's end (4.510, 1.950) to (4.510, 2.010) (0.060 m, where wall")
+    assert errors_of(fixed) == [] and not any("out of wall 7" in c for c in changes)  # C's side keeps its wall
+    np.testing.assert_allclose(sorted(fixed.doors[0][:, 1]), [2.01, 2.85])
+
+
+def test_fix_drops_a_door_that_spans_no_wall():
+    passage = [[[4.51, 0.51], [4.51, 1.2]], [[4.51, 2.8], [4.51, 3.51]]]  # an open passage 1.6 m wide
+    walls = [OUTLINES[i] for i in (0, 2, 3, 4, 5, 6)] + passage + passage
+    fp = plan(walls, doors=[DOOR, [[4.51, 1.6], [4.51, 2.4]]][1:])
+    (f,) = errors_of(fp)
+    assert f.kind == "no-wall" and f.fix == "drops the door"
+    fixed, changes = C.repair(fp)
+    assert changes == ["dropped door 0 (4.510, 1.600)-(4.510, 2.400): no wall runs along it (its ends are 0.400 m "
+                       "and 0.400 m from the nearest wall), so it is no gap in any wall"]
+    assert len(fixed.doors) == 0 and errors_of(fixed) == []
+    np.testing.assert_array_equal(fixed.walls, fp.walls)  # the raster stays as it was
+
+
+# The change lines that carry out a finding's fix (any one of them), by kind; {k} the door,
+# {j} the wall or room, {k2} the second door of a split door.
+REPAIR_LINES = {
+    "zero-length": [r"dropped zero-length {what} {j} "],
+    "split-door": [r"merged door pieces: door {k} .* and door {k2} "],
+    "off-wall-line": [r"moved door {k} "],
+    "no-wall": [r"dropped door {k} "],
+    "end-overhang": [r"(snapped|moved|trimmed) door {k}\b"],
+    "end-short": [r"(snapped|moved|trimmed) door {k}\b"],
+    "covers-wall": [r"removed wall {j} "],
+    "wall-crosses-door": [r"cut door {k}'s gap \(.*\) out of wall {j}$", r"(trimmed|moved) door {k}\b"],
+    "wall-beside-door": [r"moved door {k} "],
+    "room-too-small": [r"dropped room {j} "],
+    "room-zero-area": [r"dropped room {j} "],
+}
+
+
+def _carried_out(f: C.Finding, changes: list[str], merged_into: dict[int, int]) -> bool:
+    import re
+
+    words = f.subject.split()
+    doors = [int(m) for m in re.findall(r"\bdoors? (\d+)", f.subject + " " + f.message)]
+    doors += [int(m) for m in re.findall(r"\bdoors \d+ and (\d+)", f.subject)]
+    k = merged_into.get(doors[0], doors[0]) if doors else None
+    fill = dict(what=words[0], j=words[1] if len(words) > 1 else "", k=k, k2=doors[-1] if doors else None)
+    return any(re.search(p.format(**fill), c) for p in REPAIR_LINES[f.kind] for c in changes)
+
+
+def test_fix_makes_literal_real_plans_valid_and_reports_every_repair(tmp_path, capsys):
+    """60 plans as annotation sets convert literally (tests/realplans.py): --fix makes every one
+    valid that has no defect past the safe repairs (at least 57), with a line for each fix the
+    checker announced, nothing changed that no line names, and every doorway open in map.png;
+    the others are refused and left as they were."""
+    import re
+
+    from cf2loc_jax.floorplan import cli
+    from tests import realplans
+
+    valid_before = valid_after = refused = 0
+    used = set()
+    for seed, lit in enumerate(realplans.corpus()):
+        path, out = tmp_path / f"plan_{seed:02d}.json", tmp_path / f"fixed_{seed:02d}.json"
+        path.write_text(json.dumps(lit.plan))
+        before = path.read_bytes()
+        fp = F.Floorplan.from_json(path, validate=False)
+        found = C.find_problems(fp)
+        valid_before += not any(f.severity == C.ERROR for f in found)
+        code = cli.main(["check", str(path), "--fix", "--out", str(out)])
+        stdout = capsys.readouterr().out
+        assert path.read_bytes() == before
+        if lit.unfixable:
+            assert code == 2 and not out.exists() and "nothing written, the plan is unchanged" in stdout, seed
+            refused += 1
+            continue
+        assert code == 0, (seed, stdout)
+        valid_after += 1
+        changes = [line.split(": fixed: ", 1)[1] for line in stdout.splitlines() if ": fixed: " in line]
+        used |= {c.split()[0] + (" " + c.split()[1] if c.startswith("dropped") else "") for c in changes}
+        fixed = F.Floorplan.from_json(out)  # valid
+        merges = [re.match(r"merged door pieces: door (\d+) .* and door (\d+) ", c) for c in changes]
+        merged_into = {int(m[2]): int(m[1]) for m in merges if m}
+        for f in found:
+            if f.fix:
+                assert _carried_out(f, changes, merged_into), (seed, f.line())
+        # What no line names is as it was: rooms, walls, doors.
+        named = lambda what, i: any(re.search(rf"\b{what} {i}\b", c) for c in changes)  # noqa: E731
+        assert [i for i in range(len(fp.rooms)) if named("room", i)] == list(lit.small_rooms)
+        kept_rooms = [r for i, r in enumerate(fp.rooms) if i not in lit.small_rooms]
+        assert all(np.allclose(a, b) for a, b in zip(fixed.rooms, kept_rooms, strict=True))
+        walls_now = {tuple(np.round(w, 6).ravel()) for w in fixed.walls}
+        assert all(tuple(np.round(w, 6).ravel()) in walls_now for j, w in enumerate(fp.walls) if not named("wall", j))
+        gone = {k for c in changes for k in map(int, re.findall(r"^dropped door (\d+) ", c))} | set(merged_into)
+        assert gone >= set(lit.stray_doors)
+        ids = [k for k in range(len(fp.doors)) if k not in gone]
+        assert len(ids) == len(fixed.doors)
+        for k, door in zip(ids, fixed.doors):
+            reshaped = any(re.match(rf"(moved|trimmed|snapped) door {k}\b|merged door pieces: door {k} ", c)
+                           for c in changes)
+            assert reshaped or np.allclose(door, fp.doors[k]), (seed, k)
+            assert _doorway_open(fixed, door), (seed, k)
+        # Doors drawn off their line or past a corner are repaired, unless they stayed within the tolerance.
+        for doors, flags, verbs in ((lit.off_line_doors, r"\[(off-wall-line|wall-beside-door)\b", "moved"),
+                                    (lit.overshooting_doors, r"crosses door {k} |\[end-overhang\b", "trimmed|snapped")):
+            for k in doors:
+                flagged = any(re.search(flags.format(k=k), f.text()) and re.search(rf"\bdoor {k} ", f.text())
+                              for f in found)
+                repaired = any(re.match(rf"({verbs}) door {k}\b", c) for c in changes)
+                assert repaired or not flagged, (seed, k)
+        pairs = list(zip(lit.leaves[::2], lit.leaves[1::2]))
+        assert all(merged_into.get(b) == a for a, b in pairs), seed
+    assert valid_before == 0 and valid_after >= 57 and valid_after + refused == realplans.CORPUS_SIZE
+    assert used >= {"cut", "closed", "moved", "trimmed", "snapped", "merged", "dropped door", "dropped room"}

@@ -456,7 +456,7 @@ def test_cli_bad_floorplans_list_every_problem(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     lines = r.stderr.splitlines()
     assert len(lines) == 3 and all(line.startswith("error: ") for line in lines)
-    assert str(bad) in lines[0] and "not on a wall" in lines[0] and "[no-wall]" in lines[0]
+    assert str(bad) in lines[0] and "not on a wall" in lines[0] and "[no-wall; --fix drops the door]" in lines[0]
     assert str(bad) in lines[1] and "self-intersecting" in lines[1]
     assert str(small) in lines[2] and "room-too-small" in lines[2]
     assert not (tmp_path / "out").exists()

@@ -371,31 +371,54 @@ def test_layout_depth_columns_reads_the_annotation():
     np.testing.assert_allclose(got, want, rtol=1e-9)
 
 
-def test_existing_dataset_keeps_its_split_and_foreign_folders(tmp_path, capsys):
-    """prepare_zind into an existing dataset merges split.yaml and deletes nothing it did not write."""
+def _tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() if p.is_file() else b"" for p in sorted(root.rglob("*"))}
+
+
+def test_another_dataset_as_out_is_refused_untouched(tmp_path, capsys):
+    """An S3D-layout dataset (scene folders without the .complete marker, its own split.yaml):
+    prepare_zind neither rewrites its split.yaml nor adds scenes to it."""
+    write_tour(tmp_path / "raw", name="0000")
+    out = tmp_path / "s3d"
+    (out / "scene_03000").mkdir(parents=True)
+    (out / "scene_03000" / "map.png").write_bytes(b"png")
+    (out / "split.yaml").write_text(yaml.safe_dump({"train": ["scene_03000"]}))
+    before = _tree(out)
+    code, lines = run_main(capsys, "--raw", tmp_path / "raw", "--out", out)
+    assert code == 2 and len(lines) == 1 and "scene_03000" in lines[0] and ".complete" in lines[0]
+    assert _tree(out) == before
+    (out / "scene_03000" / "map.png").unlink()
+    (out / "scene_03000").rmdir()  # a split.yaml alone is no output of ours either
+    code, lines = run_main(capsys, "--raw", tmp_path / "raw", "--out", out)
+    assert code == 2 and len(lines) == 1 and "split.yaml but no scene prepare_zind wrote" in lines[0]
+
+
+def test_own_output_keeps_its_split_and_takes_new_tours(tmp_path, capsys):
+    """prepare_zind into its own output merges split.yaml and deletes nothing it did not write."""
     write_tour(tmp_path / "raw", name="0000")
     out = tmp_path / "out"
-    (out / "scene_03000_s3d").mkdir(parents=True)
-    (out / "scene_03000_s3d" / "notes.txt").write_text("mine")
-    (out / "split.yaml").write_text(yaml.safe_dump({"train": ["scene_03000_s3d"], "test": ["scene_03001_s3d"]}))
+    P.prepare(tmp_path / "raw", out, None, 1, FAST, progress=False)
+    (out / "split.yaml").write_text(yaml.safe_dump({"train": ["scene_0000_floor_01"], "test": ["scene_0009_floor_01"]}))
     (out / P.PARTIAL_DIR / "keep_me").mkdir(parents=True)  # not one of ours: left alone
+    write_tour(tmp_path / "raw", name="0001")
     P.prepare(tmp_path / "raw", out, None, 1, FAST, progress=False)
     split = yaml.safe_load((out / "split.yaml").read_text())
-    assert split == {"train": ["scene_03000_s3d", "scene_0000_floor_01"], "test": ["scene_03001_s3d"], "val": []}
-    assert (out / "scene_03000_s3d" / "notes.txt").read_text() == "mine"
+    assert split == {"train": ["scene_0000_floor_01", "scene_0001_floor_01"], "test": ["scene_0009_floor_01"],
+                     "val": []}
     assert (out / P.PARTIAL_DIR / "keep_me").is_dir()
     # A scene folder without the .complete marker is not ours: refused, not replaced.
-    write_tour(tmp_path / "raw", name="0001")
-    (out / "scene_0001_floor_01").mkdir()
-    (out / "scene_0001_floor_01" / "user.txt").write_text("do not delete")
+    write_tour(tmp_path / "raw", name="0002")
+    (out / "scene_0002_floor_01").mkdir()
+    (out / "scene_0002_floor_01" / "user.txt").write_text("do not delete")
     code, lines = run_main(capsys, "--raw", tmp_path / "raw", "--out", out)
-    assert code == 2 and len(lines) == 1 and "scene_0001_floor_01" in lines[0] and ".complete" in lines[0]
-    assert (out / "scene_0001_floor_01" / "user.txt").read_text() == "do not delete"
+    assert code == 2 and len(lines) == 1 and "scene_0002_floor_01" in lines[0] and ".complete" in lines[0]
+    assert (out / "scene_0002_floor_01" / "user.txt").read_text() == "do not delete"
     assert yaml.safe_load((out / "split.yaml").read_text()) == split  # unchanged by the failed run
     # A scene the existing split.yaml has in another split is refused; split.yaml unchanged.
-    (out / "scene_0001_floor_01" / "user.txt").unlink()
-    (out / "scene_0001_floor_01").rmdir()
-    (out / "split.yaml").write_text(yaml.safe_dump(dict(split, test=["scene_0000_floor_01"], train=["scene_03000_s3d"])))
+    (out / "scene_0002_floor_01" / "user.txt").unlink()
+    (out / "scene_0002_floor_01").rmdir()
+    (out / "split.yaml").write_text(yaml.safe_dump(dict(split, test=["scene_0000_floor_01"],
+                                                        train=["scene_0001_floor_01"])))
     before = (out / "split.yaml").read_text()
     code, lines = run_main(capsys, "--raw", tmp_path / "raw", "--out", out)
     assert code == 2 and "scene_0000_floor_01 is in split 'test'" in lines[0]

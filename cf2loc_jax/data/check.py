@@ -4,7 +4,9 @@ Checks every scene of every split in ``split.yaml`` (or one ``--split``): missin
 files (every image is decoded; ``--quick`` reads headers only), truncated or non-numeric lines, NaN poses,
 count mismatches between images, poses, depth rows (and semantic rays), depth rows whose width
 is not ``--num-rays``, poses outside the map or on a wall pixel (gray value < 128, the official
-ZInD ray-cast threshold; the ``wall`` class for colour maps), and split entries without a folder.
+ZInD ray-cast threshold; the ``wall`` class for colour maps), and split entries without a folder
+(``--skip-missing-scenes`` counts them as skipped instead, as training and evaluation with
+``config.dataset.skip_missing_scenes`` do).
 A split whose folders hold ``odometry.txt`` is a sequence split (docs/sequences.md): every folder
 needs odometry with frames - 1 lines of finite numbers, a floorplan, and (with ground truth)
 frames in the free space and steps that do not cross a wall (:mod:`cf2loc_jax.data.sequences`).
@@ -48,6 +50,7 @@ class Report:
     scenes: int = 0
     frames: int = 0
     rows: list[tuple[str, Problem]] = dataclasses.field(default_factory=list)
+    skipped: list[str] = dataclasses.field(default_factory=list)  # listed folders that do not exist, skipped
 
     @property
     def clean(self) -> bool:
@@ -66,8 +69,9 @@ class Report:
 
     def summary(self) -> str:
         verdict = "clean" if self.clean else f"{len(self.rows)} problem{'s' * (len(self.rows) != 1)}"
+        skipped = f" ({len(self.skipped)} listed folders that do not exist skipped)" if self.skipped else ""
         return (f"{self.root} ({self.layout}; splits {', '.join(self.splits)}): "
-                f"{self.scenes} scenes, {self.frames} frames indexed: {verdict}")
+                f"{self.scenes} scenes, {self.frames} frames indexed{skipped}: {verdict}")
 
 
 def _relative(path: str, root: str) -> str:
@@ -95,8 +99,10 @@ def check_dataset(
     num_rays: int = DEFAULT_NUM_RAYS,
     workers: int = 4,
     progress: bool = True,
+    skip_missing: bool = False,
 ) -> Report:
-    """Scan a dataset and collect every problem (see the module docstring).
+    """Scan a dataset and collect every problem (see the module docstring); ``skip_missing``
+    lists split entries without a folder in ``Report.skipped`` instead of as problems.
 
     Bad input that prevents any check (unknown layout, no root, no or invalid split file, an
     unknown split) raises :class:`~cf2loc_jax.core.errors.InputError`.
@@ -121,7 +127,11 @@ def check_dataset(
             else:
                 scenes, missing, problems = scan_split(root, spec, split, split_path, resolution, bar)
             for name in missing:
-                report.rows.append((split, Problem(name, str(root / name), f"listed in {split_path.name} but the folder is missing")))
+                if skip_missing:
+                    report.skipped.append(name)
+                else:
+                    report.rows.append((split, Problem(name, str(root / name),
+                                                       f"listed in {split_path.name} but the folder is missing")))
             report.rows += [(split, p) for p in problems]
             if not scenes:
                 continue
@@ -160,6 +170,9 @@ def build_parser() -> errors.ArgumentParser:
     p.add_argument("--num-rays", type=int, default=DEFAULT_NUM_RAYS, help="expected depth values per row")
     p.add_argument("--quick", action="store_true", help="read image headers only, do not decode every image")
     p.add_argument("--workers", type=int, default=4, help="threads decoding images")
+    p.add_argument("--skip-missing-scenes", action="store_true",
+                   help="split entries without a folder are skipped, not problems "
+                        "(config.dataset.skip_missing_scenes of train and evaluate)")
     return p
 
 
@@ -177,7 +190,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     check_args(args)
     report = check_dataset(args.root, args.layout, args.split, args.split_file, args.resolution,
                            decode_images=not args.quick, num_rays=args.num_rays, workers=args.workers,
-                           progress=sys.stderr.isatty())
+                           progress=sys.stderr.isatty(), skip_missing=args.skip_missing_scenes)
     if report.rows:
         print(report.table())
     print(report.summary())

@@ -39,10 +39,11 @@ Further facts the table cannot hold:
   maps have ``y`` flipped (``vy = -y / res - bbox``), F3Loc's do not. Depth values are passed
   through unchanged.
 * ``split.yaml``: a mapping ``split -> [scene, ...]``; whitespace inside names is dropped,
-  duplicates and scenes shared by two splits are refused, and listed scenes whose folder is
-  missing are skipped with a warning (the official behaviour: the released S3D split lists
-  unavailable training scenes). SemRayLoc keeps its split outside the data folder
-  (``datasets_semrayloc/split.yaml``): pass ``split_file``.
+  duplicates and scenes shared by two splits are refused, and so are listed scenes whose folder
+  is missing (an evaluation would silently cover less than its split says) unless the caller
+  asks to skip them (``skip_missing``; ``config.dataset.skip_missing_scenes``), as the official
+  loader does: the released S3D split lists unavailable training scenes. SemRayLoc keeps its
+  split outside the data folder (``datasets_semrayloc/split.yaml``): pass ``split_file``.
 
 Where REFERENCE.md §2 and the sources differ: SemRayLoc's depth file is ``depth.txt`` (the
 official SemRayLoc config sets ``depth_file: depth.txt``), not ``depth40.txt``; its S3D scenes
@@ -58,9 +59,9 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import logging
 import math
 import os
-import warnings
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -73,8 +74,11 @@ from cf2loc_jax.floorplan import plan as floorplan
 from cf2loc_jax.floorplan.geometry import render_gray
 from cf2loc_jax.core.errors import InputError
 
+log = logging.getLogger(__name__)
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 TWO_PI = 2.0 * math.pi
+MISSING_SHOWN = 5  # scene folders a missing-folders line names (then "...")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -648,12 +652,14 @@ def open_dataset(
     resolution: float | None = None,
     map_cache_size: int = 8,
     progress: bool = False,
+    skip_missing: bool = False,
 ) -> FrameDataset:
     """Index ``split`` of the dataset at ``root`` in ``layout``; strict like the official loader.
 
     Any problem in a listed scene (missing or unreadable file, truncated or NaN line, count
-    mismatch) raises an :class:`InputError` naming the file and line; listed scenes without a
-    folder are skipped with a ``RuntimeWarning``. ``resolution`` overrides the layout's m/px.
+    mismatch) raises an :class:`InputError` naming the file and line; so do listed scenes
+    without a folder (one line naming them), which ``skip_missing`` skips with a logged warning
+    instead. ``resolution`` overrides the layout's m/px.
     """
     spec = get_layout(layout)
     bar = None
@@ -667,7 +673,13 @@ def open_dataset(
     if problems:
         raise problems[0].to_error()
     if missing:
-        shown = ", ".join(missing[:5]) + (", ..." if len(missing) > 5 else "")
-        warnings.warn(f"split {split!r} lists {len(missing)} scene folders missing under {root}; skipped: {shown}",
-                      RuntimeWarning, stacklevel=2)
+        shown = ", ".join(missing[:MISSING_SHOWN]) + (", ..." if len(missing) > MISSING_SHOWN else "")
+        one = len(missing) == 1
+        what = (f"split {split!r} lists {len(missing)} scene folder{'' if one else 's'} that "
+                f"{'does' if one else 'do'} not exist")
+        if not skip_missing:
+            split_path = Path(split_file) if split_file is not None else Path(root) / "split.yaml"
+            raise InputError(f"{what} under {root}: {shown} (fix the split, or skip them with "
+                             "config.dataset.skip_missing_scenes=true)", split_path)
+        log.warning("warning: %s under %s; skipped: %s", what, root, shown)
     return FrameDataset(root, spec, split, scenes, map_cache_size)

@@ -31,11 +31,13 @@ instead of rounded vertices, 10-px door/window strokes, unpadded ``scene_<tour>_
 
 Runs are resumable: each scene is written under ``OUT/.partial/`` and renamed into place with a
 ``.complete`` marker only when whole, so an interrupted run leaves nothing that looks complete
-and the next run skips the scenes already done. ``OUT`` may be an existing dataset: its
-``split.yaml`` is merged with the new scenes (never replaced), a scene folder without the
-marker (not written by this tool) is refused rather than deleted, and only this tool's own
-``.partial`` leftovers are removed. Bad input (malformed JSON, a tour without scale,
-a panorama that is not 2:1 or cannot be read) is one ``error: FILE: problem`` line and exit 2.
+and the next run skips the scenes already done. ``OUT`` must be new, empty, or this tool's own
+(partial) output: only ``split.yaml``, ``.partial/`` and scene folders with the marker; any other
+folder (a dataset of another kind, a user's folder) is refused before anything is written. Into
+its own output a run adds its scenes: ``split.yaml`` is merged with them (never replaced), and
+only this tool's own ``.partial`` leftovers are removed. Bad input (malformed JSON, a tour
+without scale, a panorama that is not 2:1 or cannot be read) is one ``error: FILE: problem``
+line and exit 2.
 """
 
 from __future__ import annotations
@@ -65,6 +67,8 @@ from cf2loc_jax.data import zind
 SPLITS = ("train", "val", "test")
 COMPLETE_MARKER = ".complete"
 PARTIAL_DIR = ".partial"
+SPLIT_FILE = "split.yaml"
+FOREIGN_SHOWN = 3  # entries of a refused --out its error line names
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,7 +295,7 @@ def prepare(
     ``skip_invalid``, ``split.yaml`` is then not written (it would look complete) and the first
     failure is raised after every other tour is done.
     """
-    validate.output_dir(str(out), "--out")
+    check_out(Path(out))
     tours = find_tours(raw)
     split_of = load_partition(partition) if partition is not None else None
     warn = lambda msg: tqdm.write(f"warning: {msg}", file=sys.stderr)  # noqa: E731
@@ -364,11 +368,33 @@ def prepare(
     return summary
 
 
+def check_out(out: Path) -> None:
+    """``--out`` is creatable, or an empty folder, or this tool's own (partial) output: nothing
+    in it but ``split.yaml``, ``.partial/`` and scene folders with the ``.complete`` marker (and
+    one of the last two). Anything else is another dataset or a user's folder: refused, so that
+    no split.yaml of theirs is rewritten and no scene is added to it."""
+    validate.output_dir(str(out), "--out")
+    if not out.is_dir():
+        return
+    entries = sorted(os.listdir(out))
+    own = [e for e in entries if e == PARTIAL_DIR or is_complete(out / e)]
+    foreign = [e for e in entries if e not in own and e != SPLIT_FILE]
+    if foreign:
+        shown = ", ".join(foreign[:FOREIGN_SHOWN]) + (", ..." if len(foreign) > FOREIGN_SHOWN else "")
+        why = f"it holds {shown}, which prepare_zind did not write (no {COMPLETE_MARKER} marker)"
+    elif entries and not own:
+        why = f"it holds a {SPLIT_FILE} but no scene prepare_zind wrote"
+    else:
+        return
+    raise errors.InputError(f"--out is another dataset or folder: {why}; give a new or empty folder, or one "
+                            "this tool wrote", out)
+
+
 def read_existing_splits(out: Path) -> dict[str, list[str]]:
     """The ``split.yaml`` already in ``out`` (validated), or ``{}``."""
     from cf2loc_jax.data.layouts import read_splits
 
-    return read_splits(out / "split.yaml") if (out / "split.yaml").exists() else {}
+    return read_splits(out / SPLIT_FILE) if (out / SPLIT_FILE).exists() else {}
 
 
 def merge_splits(existing: dict[str, list[str]], new: dict[str, list[str]], out: Path) -> dict[str, list[str]]:

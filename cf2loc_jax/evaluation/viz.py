@@ -30,7 +30,12 @@ def _to_rgb(map_img: np.ndarray) -> np.ndarray:
 
 
 def _arrow(img, pose, scale, length_px, color, thickness):
+    """An arrow at ``pose`` (map pixels); none for a pose that is not finite or whose arrow lies
+    wholly off the picture (OpenCV's integer coordinates would overflow far outside it)."""
     x, y, t = float(pose[0]) * scale, float(pose[1]) * scale, float(pose[2])
+    h, w = img.shape[:2]
+    if not (math.isfinite(x + y + t) and -length_px <= x <= w + length_px and -length_px <= y <= h + length_px):
+        return
     tip = (int(round(x + length_px * math.cos(t))), int(round(y + length_px * math.sin(t))))
     cv2.arrowedLine(img, (int(round(x)), int(round(y))), tip, color, thickness, cv2.LINE_AA, tipLength=0.35)
 

@@ -8,18 +8,30 @@ warnings. :func:`repair` applies the repairs that cannot change what the plan me
 
 * dropping zero-length walls, doors and windows;
 * merging collinear door pieces (one opening drawn as two doors);
-* snapping a door end that misses its wall by at most ``CheckConfig.snap_m`` onto it;
-* cutting door gaps (:func:`cf2loc_jax.floorplan.plan.cut_door_gaps`): doors must be gaps in the walls.
+* moving a door at most ``CheckConfig.snap_m`` across its line onto the middle of the walls
+  along it (a door beside its wall line, or between two drawings of one wall);
+* trimming a door end drawn at most ``snap_m`` past a wall that crosses it (past the corner);
+* snapping a door end that misses its wall by at most ``snap_m`` onto it;
+* dropping a door that spans no wall (an annotation over an open passage or in a room);
+* dropping rooms below ``CheckConfig.min_room_area_m2`` from the rooms (closets, shafts, label
+  boxes: nobody stands in them; their walls stay), unless ``CheckConfig.keep_small_rooms``;
+* cutting door gaps (:func:`cf2loc_jax.floorplan.geometry.cut_door_gaps`) out of every wall piece
+  under a door: doors must be gaps in the walls.
+
+Every change is one line naming the door, wall or room as the input file numbers it. A plan
+that is still invalid after them is not written by the CLI (nothing changes).
 
 The four ways a door can fail to be "on a wall" are told apart: an end that overhangs the end of
 the wall it runs along (``end-overhang``) or stops short of the next wall (``end-short``), a door
 over an opening with no wall along it (``no-wall``), a door that covers the whole wall piece it
 lies on, so that cutting its gap leaves nothing to hold it (``covers-wall``), and a door beside
-the wall line (``off-wall-line``). Walls that run through a doorway (``wall-crosses-door``) and
-rooms smaller than ``CheckConfig.min_room_area_m2`` (``room-too-small``: label boxes are not free
-space) are errors; rooms open to the outside (``open-to-outside``: rays from them leave the plan)
-are warnings. Distances are compared with :data:`cf2loc_jax.floorplan.plan.ROUNDING_SLACK_M` of slack,
-so a plan exactly at a tolerance passes in memory and after the JSON's rounding alike.
+the wall line (``off-wall-line``). Walls that run through a doorway (``wall-crosses-door``: along
+it, or across it), a wall through the opening just beside the door's line, where the gap cut
+misses it (``wall-beside-door``), and rooms smaller than ``CheckConfig.min_room_area_m2``
+(``room-too-small``: label boxes are not free space) are errors; rooms open to the outside
+(``open-to-outside``: rays from them leave the plan) are warnings. Distances are compared with
+:data:`cf2loc_jax.floorplan.geometry.ROUNDING_SLACK_M` of slack, so a plan exactly at a tolerance
+passes in memory and after the JSON's rounding alike.
 """
 
 from __future__ import annotations
@@ -27,7 +39,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Sequence
 
 import cv2
 import numpy as np
@@ -46,17 +58,18 @@ class CheckConfig:
     """Tolerances of the checker and the repairs (metres unless named otherwise)."""
 
     min_room_area_m2: float = 1.0  # smaller rooms are label boxes, not space a camera stands in
-    parallel_deg: float = 5.0  # a door or window runs along a wall within this angle
+    parallel_deg: float = G.PARALLEL_DEG  # a door or window runs along a wall within this angle
     end_tol_m: float = 0.02  # an end may miss its wall by max(this, end_tol_px) beyond half the
     end_tol_px: float = 2.0  # wall thickness (the pre-existing "on a wall" tolerance)
-    snap_m: float = 0.15  # --fix snaps door ends that miss their wall by at most this much
+    snap_m: float = 0.15  # --fix moves, trims and snaps doors by at most this much
     near_m: float = 0.5  # a parallel wall this close makes a door "off the wall line" (else "no wall")
     opening_min_m: float = 0.1  # an opening to the outside narrower than this is a raster artefact
+    keep_small_rooms: bool = False  # --fix leaves rooms below min_room_area_m2 (errors) instead of dropping them
 
     def check(self) -> "CheckConfig":
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if not (math.isfinite(v) and v >= 0):
+            if not isinstance(v, bool) and not (math.isfinite(v) and v >= 0):
                 raise errors.InputError(f"{f.name} must be a number >= 0, got {v}")
         return self
 
@@ -187,6 +200,126 @@ def _snap_target(s: np.ndarray, sup: _Support, k: int) -> np.ndarray:
     return s[0] + t * sup.rel.u
 
 
+def _normal(s: np.ndarray) -> np.ndarray:
+    d = s[1] - s[0]
+    return np.array([-d[1], d[0]]) / np.hypot(*d)
+
+
+def _signed_offsets(s: np.ndarray, walls: np.ndarray) -> np.ndarray:
+    """Signed distances ``[N]`` from the middle of ``s`` to each wall's line, along ``_normal(s)``."""
+    mid = 0.5 * (s[0] + s[1])
+    e = walls[:, 1] - walls[:, 0]
+    el = _lengths(walls)
+    eu = e / np.where(el > 0, el, 1.0)[:, None]
+    foot = walls[:, 0] + np.einsum("ij,ij->i", mid - walls[:, 0], eu)[:, None] * eu
+    return (foot - mid) @ _normal(s)
+
+
+def _reach(rel: _Along, tol: float) -> np.ndarray:
+    """Walls whose extent along ``s`` overlaps it or stops within ``tol`` of its ends."""
+    slack = G.ROUNDING_SLACK_M
+    return (rel.hi >= -tol - slack) & (rel.lo <= rel.length + tol + slack)
+
+
+def _overlap(rel: _Along) -> np.ndarray:
+    """How far each wall's extent runs along ``s`` inside it (negative: apart)."""
+    return np.minimum(rel.hi, rel.length) - np.maximum(rel.lo, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Door:
+    """A door against the walls: its support, the ends that touch no wall (``bad``), the
+    parallel walls within ``near_m`` that reach it (``near``: what makes it "off the wall line"
+    rather than over "no wall"), the walls through its opening just beside its line, where the
+    gap cut misses them (``beside``), and, for a door off its line or beside such a wall, the
+    move along its normal onto the middle of the walls along it that puts them all within the
+    tolerance (``shift``; ``None`` when none is needed or no move of at most ``snap_m`` does:
+    two wall lines, or none)."""
+
+    sup: _Support
+    bad: list[int]
+    near: np.ndarray
+    beside: np.ndarray
+    shift: float | None
+
+    @property
+    def no_wall(self) -> bool:
+        """An end touches no wall and no wall runs along it or near it: it spans no wall."""
+        return bool(self.bad) and not self.sup.on_line.any() and not self.near.any()
+
+    @property
+    def movable(self) -> bool:
+        """Off its line, or beside a wall through its opening, and ``shift`` repairs it."""
+        return self.shift is not None
+
+
+def _near(rel: _Along, tol: float, cfg: CheckConfig) -> np.ndarray:
+    return rel.parallel & _reach(rel, tol) & (rel.offset <= cfg.near_m)
+
+
+def _door(s: np.ndarray, walls: np.ndarray, tol: float, along: float, cfg: CheckConfig,
+          inner_ends: frozenset[int] = frozenset(), try_move: bool = True) -> _Door:
+    """:class:`_Door` of door ``s``; ``inner_ends`` are ends that meet another piece of the same
+    opening (a split door), not a wall. ``try_move=False`` leaves ``shift`` out."""
+    sup = _support(s, walls, tol, cfg, door=True)
+    rel, slack = sup.rel, G.ROUNDING_SLACK_M
+    bad = [k for k in (0, 1) if not _within(sup.end_d[k], tol) and k not in inner_ends]
+    off = _signed_offsets(s, walls)
+    band = rel.parallel & (np.abs(off) <= cfg.snap_m + tol + slack)
+    beside = band & (rel.offset > tol + slack) & (_overlap(rel) > along + slack) if sup.on_line.any() \
+        else np.zeros(len(walls), bool)
+    near = _near(rel, tol, cfg)
+    shift = None
+    lines = band & _reach(rel, tol)
+    off_line = bool(bad) and not sup.on_line.any() and near.any()
+    if try_move and (off_line or beside.any()) and lines.any():
+        # The moves that put every wall along it within the tolerance, at most snap_m: the one
+        # nearest the middle of the walls (a thick wall's centre line). It repairs the door
+        # only if the moved door has them all on its line and no other wall beside it.
+        lo, hi = float(off[lines].min()), float(off[lines].max())
+        first, last = max(hi - tol, -cfg.snap_m), min(lo + tol, cfg.snap_m)
+        move = min(max(0.5 * (lo + hi), first), last)
+        after = _door(s + move * _normal(s), walls, tol, along, cfg, inner_ends, try_move=False)
+        if first <= last + slack and after.sup.on_line[lines].all() and not after.beside.any():
+            shift = move
+    return _Door(sup, bad, near, beside, shift)
+
+
+def _crossing_points(s: np.ndarray, st: _Door, walls: np.ndarray, along: float, tol: float) -> list[tuple[int, float]]:
+    """Walls (positions) that cross door ``s`` at an angle, with the distance ``t`` from its
+    ``s[0]`` end: those farther than ``along`` from both ends, and not the wall an overhanging
+    end runs past (reported as the overhang)."""
+    rel, sup = st.sup.rel, st.sup
+    out = []
+    for j in np.nonzero(~rel.parallel)[0]:
+        w = walls[j]
+        if not G.segments_intersect(s, w):
+            continue
+        e = w[1] - w[0]
+        den = G._cross(rel.u, e)
+        if abs(den) < 1e-12:
+            continue
+        t = float(G._cross(w[0] - s[0], e) / den)
+        at = s[0] + t * rel.u
+        past = any(np.hypot(*(at - s[k])) <= sup.end_d[k] + tol for k in st.bad)
+        if along < t < rel.length - along and not past:
+            out.append((int(j), t))
+    return out
+
+
+def _trim_span(st: _Door, crossings: list[tuple[int, float]], cfg: CheckConfig) -> tuple[float, float]:
+    """The stretch ``[lo, hi]`` (metres from ``s[0]``) of the door left when each end drawn at
+    most ``snap_m`` past a crossing wall is trimmed to it."""
+    length, slack = st.sup.rel.length, G.ROUNDING_SLACK_M
+    lo, hi = 0.0, length
+    for _, t in crossings:
+        if t <= length / 2 and t <= cfg.snap_m + slack:
+            lo = max(lo, t)
+        elif t > length / 2 and length - t <= cfg.snap_m + slack:
+            hi = min(hi, t)
+    return lo, hi
+
+
 # --------------------------------------------------------------------------- checks
 
 
@@ -237,7 +370,7 @@ def find_problems(fp: Floorplan, cfg: CheckConfig = CheckConfig()) -> list[Findi
     if len(fp.walls) == 0:
         out.append(Finding("no-walls", "plan", "no walls"))
     out += _opening_problems(fp, cfg, usable)
-    rooms_ok, room_findings = _room_problems(fp, cfg, extent)
+    rooms_ok, _, room_findings = _room_problems(fp, cfg, extent)
     out += room_findings
     all_finite &= all(np.all(np.isfinite(r)) for r in fp.rooms)
     if all_finite:
@@ -250,13 +383,17 @@ def _room_name(fp: Floorplan, i: int) -> str:
     return f"room {i}" + (f" ({label})" if label else "")
 
 
-def _room_problems(fp: Floorplan, cfg: CheckConfig, extent: np.ndarray) -> tuple[list[int], list[Finding]]:
+def _room_problems(fp: Floorplan, cfg: CheckConfig,
+                   extent: np.ndarray) -> tuple[list[int], list[tuple[int, float]], list[Finding]]:
+    """Rooms that hold free space, simple rooms below the minimum area with their areas (what
+    ``--fix`` drops from the rooms), and the findings."""
     out: list[Finding] = []
     if fp.room_labels and len(fp.room_labels) != len(fp.rooms):
         out.append(Finding("room-labels", "plan", f"{len(fp.room_labels)} room labels for {len(fp.rooms)} rooms"))
     if not fp.rooms:
         out.append(Finding("no-rooms", "plan", "no free space: the floorplan has no rooms"))
-    good = []
+    good, small = [], []
+    drop = None if cfg.keep_small_rooms else "drops it from the rooms (its walls stay)"
     for i, poly in enumerate(fp.rooms):
         name = _room_name(fp, i)
         if poly.ndim != 2 or poly.shape[0] < 3 or poly.shape[1] != 2:
@@ -281,15 +418,17 @@ def _room_problems(fp: Floorplan, cfg: CheckConfig, extent: np.ndarray) -> tuple
             continue
         area = abs(G.polygon_area(poly))
         centre = tuple(poly.mean(axis=0))
+        if area < cfg.min_room_area_m2:
+            small.append((i, area))
         if area < 1e-6:
-            out.append(Finding("room-zero-area", name, "has zero area", centre))
+            out.append(Finding("room-zero-area", name, "has zero area", centre, fix=drop))
         elif area < cfg.min_room_area_m2:
             out.append(Finding("room-too-small", name, f"has {area:.2f} m² of floor, below the "
                                f"{cfg.min_room_area_m2:g} m² minimum (min_room_area_m2; a label box, not a room?)",
-                               centre))
+                               centre, fix=drop))
         else:
             good.append(i)
-    return good, out
+    return good, small, out
 
 
 def _opening_problems(fp: Floorplan, cfg: CheckConfig, usable: dict[str, np.ndarray]) -> list[Finding]:
@@ -318,41 +457,45 @@ def _opening_problems(fp: Floorplan, cfg: CheckConfig, usable: dict[str, np.ndar
                 for e in (0, 1):
                     if _within(G.point_segment_distance(doors[m][e], doors[n]), tol):
                         inner.add((m, e))
-    for kind, idx in (("door", di), ("window", usable["window"])):
-        segs = doors if kind == "door" else fp.windows
-        for i in idx:
-            s = segs[i]
-            name = f"{kind} {i} {_fmt(s[0])}-{_fmt(s[1])}"
-            if len(walls) == 0:
-                continue
-            sup = _support(s, walls, tol, cfg, kind == "door")
-            bad = [k for k in (0, 1) if not _within(sup.end_d[k], tol) and (i, k) not in inner]
-            if kind == "door":
-                out += _crossings(i, s, sup, walls, wi, along, bad, tol)
-                if sup.covered.any():
-                    continue  # reported with the covered wall
-            if bad:
-                out.append(_not_on_wall(kind, name, s, sup, bad, wi, tol, cfg))
+    if len(walls) == 0:
+        return out
+    for i in di:
+        s = doors[i]
+        st = _door(s, walls, tol, along, cfg, frozenset(e for e in (0, 1) if (i, e) in inner))
+        name = f"door {i} {_fmt(s[0])}-{_fmt(s[1])}"
+        out += _crossings(name, s, st, walls, wi, along, tol, cfg)
+        if st.sup.covered.any():
+            continue  # reported with the covered wall
+        out += _beside(name, s, st, walls, wi, tol)
+        if st.bad:
+            out.append(_not_on_wall("door", name, s, st.sup, st.bad, wi, tol, cfg, st))
+    for i in usable["window"]:
+        s = fp.windows[i]
+        sup = _support(s, walls, tol, cfg, door=False)
+        bad = [k for k in (0, 1) if not _within(sup.end_d[k], tol)]
+        if bad:
+            out.append(_not_on_wall("window", f"window {i} {_fmt(s[0])}-{_fmt(s[1])}", s, sup, bad, wi, tol, cfg))
     return out
 
 
 def _not_on_wall(kind: str, name: str, s: np.ndarray, sup: _Support, bad: list[int], wi: np.ndarray, tol: float,
-                 cfg: CheckConfig) -> Finding:
-    """Why a door/window whose ends ``bad`` touch no wall is not on one."""
+                 cfg: CheckConfig, door: _Door | None = None) -> Finding:
+    """Why a door/window whose ends ``bad`` touch no wall is not on one (``door``: its state,
+    which says what ``--fix`` can do)."""
     rel = sup.rel
     mid = tuple(0.5 * (s[0] + s[1]))
     head = "is not on a wall: "
     if not sup.on_line.any():
-        reach = (rel.hi >= -tol) & (rel.lo <= rel.length + tol)
-        near = rel.parallel & reach & (rel.offset <= cfg.near_m)
+        near = _near(rel, tol, cfg)
         if near.any():
             j = int(np.argmin(np.where(near, rel.offset, np.inf)))
+            fix = f"moves it {abs(door.shift):.3f} m onto the line" if door is not None and door.movable else None
             return Finding("off-wall-line", name, head + f"it runs {rel.offset[j]:.3f} m off the line of wall "
-                           f"{wi[j]} (tolerance {tol:.3f} m)", mid, float(rel.offset[j]))
+                           f"{wi[j]} (tolerance {tol:.3f} m)", mid, float(rel.offset[j]), fix=fix)
         d = [sup.end_d[k] for k in (0, 1)]
         return Finding("no-wall", name, head + "no wall runs along it (a door over an opening with no wall?); "
                        f"its ends are {d[0]:.3f} m and {d[1]:.3f} m from the nearest wall "
-                       f"(tolerance {tol:.3f} m)", mid, max(d))
+                       f"(tolerance {tol:.3f} m)", mid, max(d), fix="drops the door" if door is not None else None)
     k = max(bad, key=lambda e: sup.end_d[e])
     d, j, end = sup.end_d[k], int(wi[sup.end_wall[k]]), s[k]
     # Overhang: the nearest wall point lies back inside the door (it is too long at this end);
@@ -368,12 +511,28 @@ def _not_on_wall(kind: str, name: str, s: np.ndarray, sup: _Support, bad: list[i
                    f"(tolerance {tol:.3f} m){more}", tuple(end), d, fix=fix)
 
 
-def _crossings(i: int, s: np.ndarray, sup: _Support, walls: np.ndarray, wi: np.ndarray,
-               along: float, bad: list[int], tol: float) -> list[Finding]:
-    """Walls that run through door ``i``'s opening (doors must be gaps)."""
+def _beside(name: str, s: np.ndarray, st: _Door, walls: np.ndarray, wi: np.ndarray, tol: float) -> list[Finding]:
+    """Walls through a door's opening just beside its line: the gap cut misses them, so they
+    close the doorway in the raster."""
+    rel = st.sup.rel
+    overlap = _overlap(rel)
+    fix = f"moves the door {abs(st.shift):.3f} m onto the middle of its walls" if st.movable else None
+    hint = "" if fix else " (two drawings of one wall, farther apart than the tolerance?)"
     out = []
+    for j in np.nonzero(st.beside)[0]:
+        at = s[0] + rel.u * (max(float(rel.lo[j]), 0.0) + overlap[j] / 2)
+        out.append(Finding("wall-beside-door", f"wall {wi[j]}", f"runs {overlap[j]:.3f} m through {name} "
+                           f"{rel.offset[j]:.3f} m beside its line (tolerance {tol:.3f} m): the door's gap is not "
+                           f"cut in it, so it closes the doorway{hint}", tuple(at), float(rel.offset[j]), fix=fix))
+    return out
+
+
+def _crossings(name: str, s: np.ndarray, st: _Door, walls: np.ndarray, wi: np.ndarray,
+               along: float, tol: float, cfg: CheckConfig) -> list[Finding]:
+    """Walls that run through a door's opening (doors must be gaps)."""
+    out = []
+    sup, bad = st.sup, st.bad
     rel = sup.rel
-    name = f"door {i} {_fmt(s[0])}-{_fmt(s[1])}"
     k = max(bad, key=lambda e: sup.end_d[e]) if bad else -1
     for j in np.nonzero(sup.covered)[0]:
         w = walls[j]
@@ -385,27 +544,19 @@ def _crossings(i: int, s: np.ndarray, sup: _Support, walls: np.ndarray, wi: np.n
         out.append(Finding("covers-wall", f"wall {wi[j]}", f"lies entirely under {name} ({length:.3f} m; doors "
                            f"must be gaps){alone}", tuple(0.5 * (w[0] + w[1])), sup.end_d[k] if bad else None,
                            fix=None if bad else "removes it"))
-    overlap = np.minimum(rel.hi, rel.length) - np.maximum(rel.lo, 0.0)
+    overlap = _overlap(rel)
     for j in np.nonzero(sup.on_line & ~sup.covered & (overlap > along + G.ROUNDING_SLACK_M))[0]:
         t0 = max(float(rel.lo[j]), 0.0)
         at = s[0] + rel.u * (t0 + overlap[j] / 2)
         out.append(Finding("wall-crosses-door", f"wall {wi[j]}", f"runs {overlap[j]:.3f} m through {name} "
                            "(doors must be gaps in the walls)", tuple(at), float(overlap[j]), fix="cuts the gap"))
-    for j in np.nonzero(~rel.parallel)[0]:
-        w = walls[j]
-        if not G.segments_intersect(s, w):
-            continue
-        e = w[1] - w[0]
-        den = G._cross(rel.u, e)
-        if abs(den) < 1e-12:
-            continue
-        t = float(G._cross(w[0] - s[0], e) / den)
-        at = s[0] + t * rel.u
-        # An end that overhangs past this wall is reported as the overhang, not again as a crossing.
-        past = any(np.hypot(*(at - s[e])) <= sup.end_d[e] + tol for e in bad)
-        if along < t < rel.length - along and not past:
-            out.append(Finding("wall-crosses-door", f"wall {wi[j]}", f"crosses {name} {t:.3f} m from its end "
-                               "(doors must be gaps in the walls)", tuple(at), min(t, rel.length - t)))
+    crossings = _crossing_points(s, st, walls, along, tol)
+    lo, hi = _trim_span(st, crossings, cfg)
+    for j, t in crossings:
+        trimmed = (t <= lo or t >= hi) and hi - lo > G.MIN_SEGMENT_M
+        out.append(Finding("wall-crosses-door", f"wall {wi[j]}", f"crosses {name} {t:.3f} m from its end "
+                           "(doors must be gaps in the walls)", tuple(s[0] + t * rel.u), min(t, rel.length - t),
+                           fix="trims the door's end to it" if trimmed else None))
     return out
 
 
@@ -458,20 +609,51 @@ def _open_to_outside(fp: Floorplan, cfg: CheckConfig, gray: np.ndarray, room_px:
 # --------------------------------------------------------------------------- repairs
 
 
-def _drop_zero_length(fp: Floorplan, changes: list[str]) -> Floorplan:
-    kept = {}
+@dataclasses.dataclass(frozen=True)
+class _Work:
+    """A plan under repair, with the input file's number of each of its walls and doors (so
+    that every change names them as the user's file does)."""
+
+    fp: Floorplan
+    wall_ids: tuple[int, ...]
+    door_ids: tuple[int, ...]
+
+    def walls(self) -> tuple[np.ndarray, np.ndarray]:
+        """The walls the doors are measured against (finite, not zero-length), their positions."""
+        w = self.fp.walls
+        ok = np.all(np.isfinite(w), axis=(1, 2)) & (_lengths(w) >= G.MIN_SEGMENT_M)
+        return w[ok], np.nonzero(ok)[0]
+
+    def wall_name(self, positions: np.ndarray, k: int | np.ndarray) -> str:
+        ks = np.atleast_1d(k)
+        names = [str(self.wall_ids[positions[j]]) for j in ks]
+        return ("wall " if len(names) == 1 else "walls ") + ", ".join(names)
+
+    def doors(self) -> list[tuple[int, np.ndarray]]:
+        """(position, segment) of the doors that can be measured (finite, not zero-length)."""
+        return [(k, s) for k, s in enumerate(self.fp.doors)
+                if np.all(np.isfinite(s)) and np.hypot(*(s[1] - s[0])) >= G.MIN_SEGMENT_M]
+
+    def with_doors(self, doors: np.ndarray, ids: Sequence[int] | None = None) -> "_Work":
+        return dataclasses.replace(self, fp=dataclasses.replace(self.fp, doors=np.asarray(doors).reshape(-1, 2, 2)),
+                                   door_ids=self.door_ids if ids is None else tuple(ids))
+
+
+def _drop_zero_length(fp: Floorplan, changes: list[str]) -> _Work:
+    kept, ids = {}, {}
     for kind, name in (("wall", "walls"), ("door", "doors"), ("window", "windows")):
         segs = getattr(fp, name)
         zero = np.all(np.isfinite(segs), axis=(1, 2)) & (_lengths(segs) < G.MIN_SEGMENT_M)
         for i in np.nonzero(zero)[0]:
             changes.append(f"dropped zero-length {kind} {i} at {_fmt(segs[i][0])}")
         kept[name] = segs[~zero].reshape(-1, 2, 2)
-    return dataclasses.replace(fp, **kept)
+        ids[name] = tuple(int(i) for i in np.nonzero(~zero)[0])
+    return _Work(dataclasses.replace(fp, **kept), ids["walls"], ids["doors"])
 
 
-def _merge_split_doors(fp: Floorplan, cfg: CheckConfig, changes: list[str]) -> Floorplan:
-    tol = touch_tol(fp, cfg)
-    doors = [d for d in fp.doors]
+def _merge_split_doors(work: _Work, cfg: CheckConfig, changes: list[str]) -> _Work:
+    tol = touch_tol(work.fp, cfg)
+    doors, ids = list(work.fp.doors), list(work.door_ids)
     merged = True
     while merged:
         merged = False
@@ -482,26 +664,73 @@ def _merge_split_doors(fp: Floorplan, cfg: CheckConfig, changes: list[str]) -> F
                 if rel.parallel[0] and rel.offset[0] <= tol + G.ROUNDING_SLACK_M and gap <= tol:
                     lo, hi = min(0.0, float(rel.lo[0])), max(rel.length, float(rel.hi[0]))
                     new = np.stack([doors[a][0] + lo * rel.u, doors[a][0] + hi * rel.u])
-                    changes.append(f"merged door pieces {_fmt(doors[a][0])}-{_fmt(doors[a][1])} and "
-                                   f"{_fmt(doors[b][0])}-{_fmt(doors[b][1])} into one {hi - lo:.3f} m door")
+                    changes.append(f"merged door pieces: door {ids[a]} {_fmt(doors[a][0])}-{_fmt(doors[a][1])} "
+                                   f"and door {ids[b]} {_fmt(doors[b][0])}-{_fmt(doors[b][1])} into one "
+                                   f"{hi - lo:.3f} m door (door {ids[a]})")
                     doors[a] = new
-                    del doors[b]
+                    del doors[b], ids[b]
                     merged = True
                     break
             if merged:
                 break
-    return dataclasses.replace(fp, doors=np.asarray(doors).reshape(-1, 2, 2))
+    return work.with_doors(np.asarray(doors), ids)
 
 
-def _snap_door_ends(fp: Floorplan, cfg: CheckConfig, changes: list[str]) -> Floorplan:
-    tol = touch_tol(fp, cfg)
-    ok = np.all(np.isfinite(fp.walls), axis=(1, 2)) & (_lengths(fp.walls) >= G.MIN_SEGMENT_M)
-    walls = fp.walls[ok]
-    wi = np.nonzero(ok)[0]
+def _move_doors_onto_line(work: _Work, cfg: CheckConfig, changes: list[str]) -> _Work:
+    """Doors off their wall line, or beside a wall through their opening: onto the middle of
+    the walls along them (at most ``snap_m``), where the gap cut reaches them all."""
+    fp = work.fp
+    walls, wi = work.walls()
+    tol, along = touch_tol(fp, cfg), along_tol(fp, cfg)
     doors = np.array(fp.doors)
-    for i, s in enumerate(doors):
-        if len(walls) == 0 or not np.all(np.isfinite(s)) or np.hypot(*(s[1] - s[0])) < G.MIN_SEGMENT_M:
+    for k, s in work.doors():
+        if len(walls) == 0:
+            break
+        st = _door(s, walls, tol, along, cfg)
+        if not st.movable:
             continue
+        doors[k] = s + st.shift * _normal(s)
+        lines = st.sup.rel.parallel & _reach(st.sup.rel, tol)
+        moved = _along(doors[k], walls, cfg.parallel_deg)
+        onto = np.nonzero(lines & (moved.offset <= tol + G.ROUNDING_SLACK_M))[0]
+        changes.append(f"moved door {work.door_ids[k]} {_fmt(s[0])}-{_fmt(s[1])} {abs(st.shift):.3f} m across "
+                       f"its line onto {work.wall_name(wi, onto)}")
+    return work.with_doors(doors)
+
+
+def _trim_door_ends(work: _Work, cfg: CheckConfig, changes: list[str]) -> _Work:
+    """Door ends drawn at most ``snap_m`` past a wall that crosses the door: cut back to it."""
+    fp = work.fp
+    walls, wi = work.walls()
+    tol, along = touch_tol(fp, cfg), along_tol(fp, cfg)
+    doors = np.array(fp.doors)
+    for k, s in work.doors():
+        if len(walls) == 0:
+            break
+        st = _door(s, walls, tol, along, cfg)
+        crossings = _crossing_points(s, st, walls, along, tol)
+        lo, hi = _trim_span(st, crossings, cfg)
+        if (lo, hi) == (0.0, st.sup.rel.length) or hi - lo <= G.MIN_SEGMENT_M:
+            continue
+        u = st.sup.rel.u
+        new = np.stack([s[0] + lo * u, s[0] + hi * u])
+        for e, t in ((0, lo), (1, hi)):
+            if not np.array_equal(new[e], s[e]):
+                j = min(crossings, key=lambda c: abs(c[1] - t))[0]
+                changes.append(f"trimmed door {work.door_ids[k]}'s end {_fmt(s[e])} to {_fmt(new[e])} "
+                               f"({np.hypot(*(new[e] - s[e])):.3f} m, where {work.wall_name(wi, j)} crosses it)")
+        doors[k] = new
+    return work.with_doors(doors)
+
+
+def _snap_door_ends(work: _Work, cfg: CheckConfig, changes: list[str]) -> _Work:
+    fp = work.fp
+    tol = touch_tol(fp, cfg)
+    walls, wi = work.walls()
+    doors = np.array(fp.doors)
+    for i, s in work.doors():
+        if len(walls) == 0:
+            break
         sup = _support(s, walls, tol, cfg, door=True)
         if not sup.on_line.any() or sup.covered.any():
             continue  # off the line or over an opening: not an end to snap
@@ -514,20 +743,64 @@ def _snap_door_ends(fp: Floorplan, cfg: CheckConfig, changes: list[str]) -> Floo
             continue
         for k in (0, 1):
             if not np.array_equal(new[k], s[k]):
-                changes.append(f"snapped door {i}'s end {_fmt(s[k])} to {_fmt(new[k])} "
-                               f"({np.hypot(*(new[k] - s[k])):.3f} m, onto wall {wi[sup.end_wall[k]]})")
+                changes.append(f"snapped door {work.door_ids[i]}'s end {_fmt(s[k])} to {_fmt(new[k])} "
+                               f"({np.hypot(*(new[k] - s[k])):.3f} m, onto {work.wall_name(wi, sup.end_wall[k])})")
         doors[i] = new
-    return dataclasses.replace(fp, doors=doors)
+    return work.with_doors(doors)
+
+
+def _drop_doors_over_no_wall(work: _Work, cfg: CheckConfig, changes: list[str]) -> _Work:
+    """Doors that span no wall (no wall along them or near, an end touching none): an
+    annotation over an open passage or in a room; the walls, and so the raster, stay as they are."""
+    fp = work.fp
+    walls, _ = work.walls()
+    tol, along = touch_tol(fp, cfg), along_tol(fp, cfg)
+    drop = set()
+    for k, s in work.doors():
+        if len(walls) == 0:
+            break
+        st = _door(s, walls, tol, along, cfg)
+        if st.no_wall:
+            drop.add(k)
+            changes.append(f"dropped door {work.door_ids[k]} {_fmt(s[0])}-{_fmt(s[1])}: no wall runs along it "
+                           f"(its ends are {st.sup.end_d[0]:.3f} m and {st.sup.end_d[1]:.3f} m from the nearest "
+                           "wall), so it is no gap in any wall")
+    keep = [k for k in range(len(fp.doors)) if k not in drop]
+    return work.with_doors(fp.doors[keep], [work.door_ids[k] for k in keep])
+
+
+def _drop_small_rooms(work: _Work, cfg: CheckConfig, changes: list[str]) -> _Work:
+    """Rooms below ``min_room_area_m2`` leave the rooms (nobody stands in a closet, a shaft or
+    a label box); their walls stay."""
+    fp = work.fp
+    if fp.room_labels and len(fp.room_labels) != len(fp.rooms):
+        return work  # which label is whose is unclear: reported, not guessed
+    _, small, _ = _room_problems(fp, cfg, np.array([fp.width_m, fp.height_m]))
+    for i, area in small:
+        changes.append(f"dropped {_room_name(fp, i)} from the rooms: {area:.2f} m² of floor, below the "
+                       f"{cfg.min_room_area_m2:g} m² minimum (a closet, shaft or label box; its walls stay; "
+                       "--keep-small-rooms keeps it)")
+    gone = {i for i, _ in small}
+    keep = [i for i in range(len(fp.rooms)) if i not in gone]
+    labels = tuple(fp.room_labels[i] for i in keep) if fp.room_labels else ()
+    return dataclasses.replace(work, fp=dataclasses.replace(fp, rooms=tuple(fp.rooms[i] for i in keep),
+                                                            room_labels=labels))
 
 
 def repair(fp: Floorplan, cfg: CheckConfig = CheckConfig()) -> tuple[Floorplan, list[str]]:
     """The plan with the safe repairs applied (module docstring) and a line per change."""
     changes: list[str] = []
-    fp = _drop_zero_length(fp, changes)
-    fp = _merge_split_doors(fp, cfg, changes)
-    fp = _snap_door_ends(fp, cfg, changes)
-    fp, cut = G.cut_door_gaps(fp, touch_tol(fp, cfg), on_covered="remove")
-    return fp, changes + cut
+    work = _drop_zero_length(fp, changes)
+    work = _merge_split_doors(work, cfg, changes)
+    work = _move_doors_onto_line(work, cfg, changes)
+    work = _trim_door_ends(work, cfg, changes)
+    work = _snap_door_ends(work, cfg, changes)
+    work = _drop_doors_over_no_wall(work, cfg, changes)
+    if not cfg.keep_small_rooms:
+        work = _drop_small_rooms(work, cfg, changes)
+    out, cut = G.cut_door_gaps(work.fp, touch_tol(work.fp, cfg), on_covered="remove", parallel_deg=cfg.parallel_deg,
+                               door_ids=work.door_ids, wall_ids=work.wall_ids)
+    return out, changes + cut
 
 
 def rounded(fp: Floorplan) -> Floorplan:

@@ -25,7 +25,10 @@ def build_parser() -> errors.ArgumentParser:
     c.add_argument("--min-room-area", type=float, default=CheckConfig.min_room_area_m2,
                    help="smallest room in m² (default %(default)s)")
     c.add_argument("--snap", type=float, default=CheckConfig.snap_m,
-                   help="--fix snaps door ends at most this many metres from their wall (default %(default)s)")
+                   help="--fix moves, trims and snaps doors by at most this many metres (default %(default)s)")
+    c.add_argument("--keep-small-rooms", action="store_true",
+                   help="--fix keeps rooms below --min-room-area (they stay errors) instead of dropping them "
+                        "from the rooms (their walls stay either way)")
     return p
 
 
@@ -40,18 +43,20 @@ def check_file(path: str, fix: bool = False, out: str | None = None, cfg: CheckC
     if fix:
         fp, changes = repair(fp, cfg)
         fp = rounded(fp)
-        for c in changes:
-            print(f"{path}: fixed: {c}")
     found = find_problems(fp, cfg)
+    n_err = sum(f.severity == ERROR for f in found)
+    # A plan the repairs cannot make valid is not written: its repairs are what they would do.
+    done = "fixed" if not n_err else "would fix (not written)"
+    for c in changes:
+        print(f"{path}: {done}: {c}")
     for f in found:
         print(f.line(out if fix else path), file=sys.stderr)
-    n_err = sum(f.severity == ERROR for f in found)
     n_warn = len(found) - n_err
     warn = f", {n_warn} warning{'s' * (n_warn != 1)}" if n_warn else ""
     if n_err:
         what = "after the repairs" if fix else ""
         print(f"{path}: {n_err} error{'s' * (n_err != 1)}{warn} {what}".rstrip()
-              + ("; nothing written" if fix else ""))
+              + ("; nothing written, the plan is unchanged" if fix else ""))
         return errors.EXIT_BAD_INPUT
     if fix:
         folder = os.path.dirname(os.path.abspath(out))
@@ -69,5 +74,6 @@ def check_file(path: str, fix: bool = False, out: str | None = None, cfg: CheckC
 @errors.cli
 def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
-    cfg = dataclasses.replace(CheckConfig(), min_room_area_m2=a.min_room_area, snap_m=a.snap).check()
+    cfg = dataclasses.replace(CheckConfig(), min_room_area_m2=a.min_room_area, snap_m=a.snap,
+                              keep_small_rooms=a.keep_small_rooms).check()
     return check_file(a.plan, a.fix, a.out, cfg)

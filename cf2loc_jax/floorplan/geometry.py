@@ -24,6 +24,7 @@ if TYPE_CHECKING:
 
 MAX_RASTER_PX = 20000  # refuse rasters whose side exceeds this (a resolution typo)
 MIN_SEGMENT_M = 1e-4  # shorter walls/doors/windows count as zero-length
+PARALLEL_DEG = 5.0  # a door or window runs along a wall within this angle (the checker and the gap cut)
 JSON_DECIMALS = 6  # to_json rounds coordinates to micrometres
 # Tolerance checks allow this much more, so that a plan exactly at a tolerance passes in memory and
 # after the JSON's rounding alike (each rounded coordinate moves by up to 0.5e-6 m).
@@ -108,9 +109,11 @@ def point_segment_distance(pt: np.ndarray, seg: np.ndarray) -> float:
     return float(np.hypot(*(pt - (seg[0] + t * d))))
 
 
-def _subtract_segment(wall: np.ndarray, door: np.ndarray, tol: float) -> tuple[list[np.ndarray], float]:
-    """``wall`` minus the stretch covered by ``door`` when they are collinear within ``tol``,
-    and the length removed. A zero-length wall or door is returned untouched."""
+def _subtract_segment(wall: np.ndarray, door: np.ndarray, tol: float,
+                      parallel_deg: float = PARALLEL_DEG) -> tuple[list[np.ndarray], float]:
+    """``wall`` minus the stretch covered by ``door`` when they are collinear (within
+    ``parallel_deg`` and ``tol``), and the length removed. A zero-length wall or door is
+    returned untouched."""
     e = wall[1] - wall[0]
     length = float(np.hypot(*e))
     d = door[1] - door[0]
@@ -118,7 +121,7 @@ def _subtract_segment(wall: np.ndarray, door: np.ndarray, tol: float) -> tuple[l
     if length < MIN_SEGMENT_M or door_len < MIN_SEGMENT_M:
         return [wall], 0.0
     e = e / length
-    if abs(_cross(e, d / door_len)) > math.sin(math.radians(2)):
+    if abs(_cross(e, d / door_len)) > math.sin(math.radians(parallel_deg)):
         return [wall], 0.0
     if max(abs(_cross(e, x - wall[0])) for x in door) > tol:
         return [wall], 0.0
@@ -136,44 +139,51 @@ def _subtract_segment(wall: np.ndarray, door: np.ndarray, tol: float) -> tuple[l
 COVERED_ACTIONS = ("error", "remove")
 
 
-def cut_door_gaps(fp: Floorplan, tol_m: float | None = None, on_covered: str = "error") -> tuple[Floorplan, list[str]]:
+def cut_door_gaps(fp: Floorplan, tol_m: float | None = None, on_covered: str = "error",
+                  parallel_deg: float = PARALLEL_DEG, door_ids: Sequence[int] | None = None,
+                  wall_ids: Sequence[int] | None = None) -> tuple[Floorplan, list[str]]:
     """``fp`` with a gap cut for every door, and one line per change.
 
-    A wall is cut where a door segment is parallel to it (within 2 deg) and within ``tol_m`` of
-    its line (default: half the wall thickness plus one pixel); with a wall thickness the wall
-    body is closed across it at both jambs, as S3D's door polygons' short edges do (unless a
-    wall already closes it there). Zero-length doors cut nothing and zero-length walls are kept
-    (the checker reports both). A wall entirely under a door raises :class:`InputError`
-    (``on_covered="error"``) or is removed and listed (``"remove"``): nothing disappears silently.
+    Every wall piece a door segment runs along (within ``parallel_deg``, and within ``tol_m`` of
+    its line; default: half the wall thickness plus one pixel) is cut, however many overlap or
+    follow each other through the opening; with a wall thickness the wall body is closed across
+    it at both jambs, as S3D's door polygons' short edges do (unless a wall already closes it
+    there). Zero-length doors cut nothing and zero-length walls are kept (the checker reports
+    both). A wall entirely under a door raises :class:`InputError` (``on_covered="error"``) or
+    is removed and listed (``"remove"``): nothing disappears silently. ``door_ids`` and
+    ``wall_ids`` number the doors and walls in the lines (default: their positions), so that a
+    caller that dropped some before can name them as the user's file does.
     """
     if on_covered not in COVERED_ACTIONS:
         raise ValueError(f"on_covered must be one of {COVERED_ACTIONS}, got {on_covered!r}")
     tol = fp.wall_thickness / 2 + fp.resolution if tol_m is None else tol_m
-    walls: list[tuple[np.ndarray, int]] = [(w, i) for i, w in enumerate(fp.walls)]
+    door_ids = range(len(fp.doors)) if door_ids is None else door_ids
+    wall_ids = range(len(fp.walls)) if wall_ids is None else wall_ids
+    walls: list[tuple[np.ndarray, str]] = [(w, f"wall {wall_ids[i]}") for i, w in enumerate(fp.walls)]
     changes: list[str] = []
-    for di, door in enumerate(fp.doors):
+    for door, di in zip(fp.doors, door_ids):
         if not np.all(np.isfinite(door)) or np.hypot(*(door[1] - door[0])) < MIN_SEGMENT_M:
             continue
         cut, cut_any = [], False
         for w, src in walls:
-            pieces, removed = _subtract_segment(w, door, tol)
+            pieces, removed = _subtract_segment(w, door, tol, parallel_deg)
             if removed > 0:
                 cut_any = True
                 if pieces:
-                    changes.append(f"cut door {di}'s gap ({removed:.3f} m) out of wall {src}")
+                    changes.append(f"cut door {di}'s gap ({removed:.3f} m) out of {src}")
                 elif on_covered == "error":
-                    raise InputError(f"wall {src} ({np.hypot(*(w[1] - w[0])):.3f} m) lies entirely under door {di}: "
+                    raise InputError(f"{src} ({np.hypot(*(w[1] - w[0])):.3f} m) lies entirely under door {di}: "
                                      "cutting the door's gap would delete it (python -m cf2loc_jax.floorplan "
                                      "check PLAN --fix --out FIXED removes it and says so)")
                 else:
-                    changes.append(f"removed wall {src} ({np.hypot(*(w[1] - w[0])):.3f} m): it lies entirely "
+                    changes.append(f"removed {src} ({np.hypot(*(w[1] - w[0])):.3f} m): it lies entirely "
                                    f"under door {di}")
             cut += [(p, src) for p in pieces]
         if cut_any and fp.wall_thickness > 0:
             box = opening_boxes(door[None], fp.wall_thickness)[0]
             for jamb in (box[[0, 3]], box[[1, 2]]):
                 if not any(_same_segment(jamb, w, fp.resolution) for w, _ in cut):
-                    cut.append((jamb, -1))
+                    cut.append((jamb, f"door {di}'s jamb"))
                     changes.append(f"closed the {fp.wall_thickness:.3f} m wall body at door {di}'s jamb "
                                    f"{_fmt(0.5 * (jamb[0] + jamb[1]))}")
         walls = cut

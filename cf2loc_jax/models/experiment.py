@@ -51,6 +51,10 @@ def stage1_base() -> ml_collections.ConfigDict:
     c.dataset.test_split = "test"
     c.dataset.val_subset_fraction = 1.0  # official ZInD configs validate on a fixed 10% subset
     c.dataset.val_subset_seed = 42
+    # A split.yaml naming scene folders that do not exist is an error (an evaluation would cover
+    # less than its split says); True skips them with a warning, as the official loader does
+    # (the released S3D split lists unavailable training scenes).
+    c.dataset.skip_missing_scenes = False
 
     c.data = _dataclass_dict(DataConfig())
     c.model = _dataclass_dict(Stage1Config())
@@ -245,6 +249,7 @@ def open_split(config: ml_collections.ConfigDict, split: str, progress: bool = T
         resolution=d.resolution or None,
         map_cache_size=config.data.map_cache_size,
         progress=progress,
+        skip_missing=bool(d.get("skip_missing_scenes", False)),  # runs written before the field: False
     )
 
 

@@ -18,7 +18,8 @@ from cf2loc_jax.core import errors
 from cf2loc_jax.synthetic.houses import PRESETS
 from cf2loc_jax.synthetic.render import Camera
 from cf2loc_jax.synthetic.trajectories import OdometryNoise, TrajectoryConfig
-from cf2loc_jax.synthetic.writer import S3D_TEST_FRACTION, S3D_VAL_FRACTION, DatasetSpec, plan_paths, write_dataset
+from cf2loc_jax.synthetic.writer import (S3D_TEST_FRACTION, S3D_VAL_FRACTION, DatasetSpec, check_out, plan_paths,
+                                         write_dataset)
 
 
 def build_parser() -> errors.ArgumentParser:
@@ -106,6 +107,7 @@ def spec_from_args(a) -> DatasetSpec:
 @errors.cli
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
+    check_out(a.out, a.overwrite)  # before the plans are read or anything is generated
     spec = spec_from_args(a)
     summary = write_dataset(a.out, spec, workers=a.workers, overwrite=a.overwrite, progress=not a.no_progress)
     s = summary["splits"]

@@ -333,14 +333,13 @@ def is_generated_dataset(path: str) -> bool:
         return False
 
 
-def _check_out(out: str, overwrite: bool) -> None:
-    """--overwrite replaces a synthetic dataset, never a folder this writer did not make."""
+def check_out(out: str, overwrite: bool) -> None:
+    """``--out`` names a folder this writer may create or replace: not empty, not ``.``, ``..``
+    or a root (the final rename needs a name), and --overwrite replaces a synthetic dataset,
+    never a folder this writer did not make."""
+    if os.path.basename(os.path.normpath(out)) in ("", os.curdir, os.pardir):
+        raise InputError(f"--out {out!r} names no folder to create (give one, e.g. --out data/synthetic)")
     validate.output_dir(out, "--out", must_be_empty=True, overwrite=overwrite, replaceable=is_generated_dataset)
-    parent = os.path.dirname(os.path.abspath(out))
-    try:
-        os.makedirs(parent, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"cannot create the parent folder ({e.strerror})", parent) from None
 
 
 def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, overwrite: bool = False,
@@ -354,8 +353,12 @@ def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, o
     spec.check()
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
-    _check_out(out, overwrite)
+    check_out(out, overwrite)
     parent = os.path.dirname(os.path.abspath(out))
+    try:
+        os.makedirs(parent, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"cannot create the parent folder ({e.strerror})", parent) from None
     tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(os.path.abspath(out))}.tmp-", dir=parent)
     try:
         splits = split_scenes(spec.scenes, spec.val_fraction, spec.test_fraction)
@@ -385,7 +388,7 @@ def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, o
             json.dump({"format": GENERATOR_FORMAT, "version": 1, "spec": spec.to_dict()}, f, indent=1)
             f.write("\n")
         if os.path.isdir(out):
-            _check_out(out, overwrite)  # still ours (or empty) after the minutes of generating
+            check_out(out, overwrite)  # still ours (or empty) after the minutes of generating
             shutil.rmtree(out)
         os.rename(tmp, out)
     except BaseException:
