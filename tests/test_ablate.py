@@ -136,11 +136,13 @@ def test_relative_bias_switch_keeps_the_official_mapping():
 
 
 def test_quickstart_dataset_command_is_bin_quickstart_s():
-    text = (ROOT / "bin" / "quickstart").read_text().replace("\\\n", " ")
-    line = next(ln for ln in text.splitlines() if "python -m cf2loc_jax.synthetic" in ln)
+    text = (ROOT / "bin" / "quickstart").read_text()
+    synth = shlex.split(text.split("SYNTH_ARGS=(", 1)[1].split(")", 1)[0].replace("\\\n", " "), comments=True)
+    line = next(ln for ln in text.splitlines() if "python -m cf2loc_jax.synthetic --out \"$DATA\"" in ln)
     args = shlex.split(line.split("python -m cf2loc_jax.synthetic", 1)[1])
+    args = [a for a in args if a != "${SYNTH_ARGS[@]}"]
     at = args.index("--out")
-    assert tuple(args[:at] + args[at + 2:]) == ablate.QUICKSTART_SYNTHETIC_ARGS
+    assert tuple(synth + args[:at] + args[at + 2:]) == ablate.QUICKSTART_SYNTHETIC_ARGS
 
 
 def test_bad_input_is_one_line_and_exit_2(tiny_dataset, tmp_path, capsys, monkeypatch):

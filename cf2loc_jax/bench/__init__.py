@@ -14,7 +14,7 @@ import statistics
 import time
 from typing import Callable
 
-AREAS = ("synthetic", "data", "kde", "stage1", "stage2", "throughput", "train_step", "compile")
+AREAS = ("synthetic", "data", "kde", "stage1", "stage2", "tracking", "throughput", "train_step", "compile")
 
 
 def machine() -> dict:

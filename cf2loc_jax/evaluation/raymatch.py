@@ -127,9 +127,11 @@ def ray_angles(cfg: RayMatchConfig) -> np.ndarray:
     return np.radians((k.mean() - k) * cfg.ray_step_deg)
 
 
-def depth_to_rays(depth: np.ndarray, cfg: RayMatchConfig, ray_sign: int = 1) -> np.ndarray:
-    """z-depth columns ``[N, D]`` (metres, the layout's column order) -> ranges ``[N, V]`` left to right."""
-    depth = np.asarray(depth, np.float64)
+def depth_to_rays(depth: Any, cfg: RayMatchConfig, ray_sign: int = 1) -> Any:
+    """z-depth columns ``[N, D]`` (metres, the layout's column order) -> ranges ``[N, V]`` left to right.
+    NumPy in, NumPy out (float64); a JAX array (inside ``jit``) gives a JAX array."""
+    xp = jnp if isinstance(depth, jax.Array) else np
+    depth = depth if xp is jnp else np.asarray(depth, np.float64)
     chex.assert_rank(depth, 2)
     d = depth.shape[1]
     if d < 2:
@@ -267,20 +269,22 @@ def cached_table(gray: np.ndarray, resolution: float, cfg: RayMatchConfig, name:
 # --------------------------------------------------------------------------- matching
 
 
-@functools.partial(jax.jit, static_argnames=("offsets", "scale"))
-def match_volume(table: jax.Array, query_rays: jax.Array, offsets: tuple[int, ...], scale: float):
-    """Best (flat cell x orientation index, log-likelihood) per query.
-
-    ``table [R, C, O]`` (padding cells hold ``inf``), ``query_rays [Q, V]`` left to right;
-    log-likelihood ``-sum_k |T[r, c, (o + off_k) mod O] - ray_k| / scale`` (F3Loc's cost).
-    """
+def loglik_volume(table: jax.Array, query_rays: jax.Array, offsets: tuple[int, ...], scale: float) -> jax.Array:
+    """F3Loc's log-likelihood ``-sum_k |T[r, c, (o + off_k) mod O] - ray_k| / scale`` ``[Q, R, C, O]``
+    of ``query_rays [Q, V]`` (left to right) over ``table [R, C, O]`` (padding cells hold ``inf``)."""
     chex.assert_rank([table, query_rays], [3, 2])
     chex.assert_axis_dimension(query_rays, 1, len(offsets))
     cost = jnp.zeros((query_rays.shape[0], *table.shape), jnp.float32)
     for k, off in enumerate(offsets):  # V static rays, not poses
         shifted = jnp.roll(table, -off, axis=-1)
         cost = cost + jnp.abs(shifted[None] - query_rays[:, k, None, None, None])
-    loglik = (-cost / scale).reshape(query_rays.shape[0], -1)
+    return -cost / scale
+
+
+@functools.partial(jax.jit, static_argnames=("offsets", "scale"))
+def match_volume(table: jax.Array, query_rays: jax.Array, offsets: tuple[int, ...], scale: float):
+    """Best (flat cell x orientation index, log-likelihood) per query of :func:`loglik_volume`."""
+    loglik = loglik_volume(table, query_rays, offsets, scale).reshape(query_rays.shape[0], -1)
     best = jnp.argmax(loglik, axis=-1)
     return best, jnp.take_along_axis(loglik, best[:, None], axis=-1)[:, 0]
 

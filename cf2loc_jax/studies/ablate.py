@@ -48,7 +48,8 @@ QUICKSTART_DATA = "runs/quickstart/data"
 # What bin/quickstart passes to ``python -m cf2loc_jax.synthetic`` (tests/test_ablate.py keeps them equal).
 QUICKSTART_SYNTHETIC_ARGS = ("--scenes", "320", "--views-per-scene", "8", "--image-size", "120", "224",
                              "--preset", "small", "--seed", "0", "--val-fraction", "0.05",
-                             "--test-fraction", "0.25", "--workers", "2")
+                             "--test-fraction", "0.25", "--trajectories", "1", "--frames", "16",
+                             "--kidnap-share", "0.25", "--workers", "2")
 MIN_QUERIES = 300  # below this a difference of a few points of recall is noise (issue 12)
 DEFAULT_MAX_QUERIES = 640  # the quickstart's whole test split
 DEFAULT_SEEDS = (42,)  # the configs' seed: seed 42's full stage 1 is the quickstart recipe

@@ -1,0 +1,220 @@
+"""Run the trackers over sequences: CF2Loc tracking and the two histogram filters, batched over
+sequences (one jitted call per frame index for a chunk of sequences of one length), with the
+per-frame wall time of each call."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import time
+from typing import Iterator
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from cf2loc_jax.core.errors import InputError
+from cf2loc_jax.data.pipeline import stage1_loader
+from cf2loc_jax.data.sequences import Sequence, SequenceDataset
+from cf2loc_jax.data.transforms import refiner_source
+from cf2loc_jax.evaluation import raymatch
+from cf2loc_jax.floorplan import geometry as plan_geometry
+from cf2loc_jax.floorplan import plan as floorplan
+from cf2loc_jax.localization.inference import LoadedRun, SamplerConfig
+from cf2loc_jax.models import experiment
+from cf2loc_jax.tracking import histogram, particle
+
+CF2LOC = "cf2loc"
+HIST_LEARNED = "histogram_raymatch"
+HIST_ORACLE = "histogram_raymatch_oracle"
+METHODS = (CF2LOC, HIST_LEARNED, HIST_ORACLE)
+
+
+@dataclasses.dataclass
+class Tracks:
+    """One method's per-frame results for ``S`` sequences of ``F`` frames (pixels, internal poses)."""
+
+    names: list[str]
+    true: np.ndarray  # [S, F, 3]
+    resolution: np.ndarray  # [S]
+    pose: np.ndarray  # [S, F, 3]: the estimate (CF2Loc: after the refiner)
+    coarse: np.ndarray  # [S, F, 3]: CF2Loc before the refiner (= pose for the filters)
+    confidence: np.ndarray  # [S, F]
+    num_modes: np.ndarray  # [S, F]
+    frame_ms: np.ndarray  # [S, F]: the frame's share of its batched call's wall time
+    kidnap: np.ndarray  # [S]: the jump frame, -1 for none
+    symmetric: np.ndarray  # [S] bool: the house is a symmetric twin (scene.json symmetry)
+    particles: np.ndarray | None = None  # [S, F, N, 3]: CF2Loc's particles after each frame (keep_particles)
+
+
+def free_space(gray: np.ndarray, scene_dir: str, resolution: float) -> np.ndarray:
+    """Where a tracked camera may stand ``[H, W]``, without the truth: the rooms of the scene's
+    floorplan JSON and the door passages between them (:func:`floorplan.room_free_space`) when
+    it has one, else the white pixels not connected to the raster's border (the inside of the
+    house). :func:`cf2loc_jax.data.sequences.free_space` checks recorded poses instead, and may
+    use them."""
+    plan = floorplan.scene_plan_path(scene_dir)
+    if plan is not None:
+        fp = floorplan.Floorplan.from_json(plan, validate=False)
+        fp = fp if math.isclose(fp.resolution, resolution) else fp.with_resolution(resolution)
+        if (fp.height_px, fp.width_px) == gray.shape:
+            return floorplan.room_free_space(gray, plan_geometry.polygon_mask(fp.rooms, fp.resolution, *gray.shape))
+    flood = (gray == 255).astype(np.uint8)
+    h, w = gray.shape
+    mask = np.zeros((h + 2, w + 2), np.uint8)
+    for r, c in ((0, 0), (0, w - 1), (h - 1, 0), (h - 1, w - 1)):
+        if flood[r, c] == 1:
+            cv2.floodFill(flood, mask, (c, r), 2)
+    return flood == 1
+
+
+def _symmetric(scene_dir: str) -> bool:
+    path = os.path.join(scene_dir, "scene.json")
+    if not os.path.isfile(path):
+        return False
+    with open(path) as f:
+        return (json.load(f).get("symmetry") or {}).get("kind", "none") != "none"
+
+
+def pad_stack(arrays: list[np.ndarray], fill) -> np.ndarray:
+    """Rasters ``[H_i, W_i, ...]`` stacked ``[n, max H, max W, ...]``, padded with ``fill``."""
+    h = max(a.shape[0] for a in arrays)
+    w = max(a.shape[1] for a in arrays)
+    out = np.full((len(arrays), h, w, *arrays[0].shape[2:]), fill, arrays[0].dtype)
+    for i, a in enumerate(arrays):
+        out[i, :a.shape[0], :a.shape[1]] = a
+    return out
+
+
+def _chunks(seqs: list[Sequence], batch: int) -> Iterator[list[int]]:
+    """Indices of sequences with one length and resolution, ``batch`` at a time."""
+    groups: dict[tuple[int, float], list[int]] = {}
+    for i, s in enumerate(seqs):
+        groups.setdefault((len(s.frame_ids), float(s.resolution)), []).append(i)
+    for idx in groups.values():
+        for start in range(0, len(idx), batch):
+            yield idx[start:start + batch]
+
+
+@functools.lru_cache(maxsize=8)
+def _cf2loc_fn(stage1, refiner, sampler: SamplerConfig, cfg: particle.TrackerConfig, map_resolution: float,
+               ray_sign: int):
+    return jax.jit(functools.partial(particle.track_frame, stage1, refiner, sampler=sampler, cfg=cfg,
+                                     map_resolution=map_resolution, ray_sign=ray_sign))
+
+
+@functools.lru_cache(maxsize=8)
+def _histogram_fn(cfg: histogram.HistogramConfig):
+    return jax.jit(functools.partial(histogram.filter_frame, cfg=cfg))
+
+
+def _timed(fn, *args):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, 1e3 * (time.perf_counter() - t0)
+
+
+def _frames(ds: SequenceDataset, run: LoadedRun, chunk: list[int], batch_size: int) -> Iterator[dict]:
+    """The stage-1 batches of frame 0, 1, ... of the chunk's sequences (rows in chunk order)."""
+    seqs = [ds.sequences[i] for i in chunk]
+    order = np.stack([s.frame_ids for s in seqs], axis=1).reshape(-1)  # frame-major
+    data_cfg = dataclasses.replace(experiment.data_config(run.config), batch_size=len(seqs))
+    with stage1_loader(ds.frames, data_cfg, training=False, frames=order) as loader:
+        for k, batch in enumerate(loader):
+            want = order[k * len(seqs):(k + 1) * len(seqs)]
+            if not np.array_equal(np.asarray(batch["frame_id"]), want):
+                raise InputError("the frame loader changed the order of a sequence's frames", ds.frames.root)
+            yield batch
+            if k + 1 == len(seqs[0].frame_ids):
+                return
+
+
+def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...], cfg: particle.TrackerConfig,
+                  hcfg: histogram.HistogramConfig, batch_size: int = 16, seed: int = 0,
+                  raymatch_cache: str | None = None, progress: bool = True,
+                  keep_particles: bool = False) -> dict[str, Tracks]:
+    """Track every sequence of ``ds`` with each of ``methods`` (:data:`METHODS`); ``keep_particles``
+    also returns CF2Loc's particles after every frame (for pictures)."""
+    unknown = set(methods) - set(METHODS)
+    if unknown:
+        raise InputError(f"unknown tracking method(s) {sorted(unknown)}; expected some of {', '.join(METHODS)}")
+    ray_cf2loc = CF2LOC in methods and cfg.likelihood == "raymatch"
+    if HIST_LEARNED in methods or ray_cf2loc:
+        raymatch.require_depth_head(run.stage1, ds.frames.root)
+    seqs = ds.sequences
+    n_frames = max(len(s.frame_ids) for s in seqs)
+    shape = (len(seqs), n_frames)
+    out = {m: {"pose": np.zeros((*shape, 3)), "coarse": np.zeros((*shape, 3)), "confidence": np.zeros(shape),
+               "num_modes": np.zeros(shape, np.int32), "frame_ms": np.zeros(shape)} for m in methods}
+    if keep_particles and CF2LOC in methods:
+        out[CF2LOC]["particles"] = np.zeros((*shape, cfg.num_particles, 3))
+    sampler = SamplerConfig.from_config(run.config)
+    variables = {"stage1": run.stage1_vars, "refiner": run.refiner_vars}
+    representation = run.refiner.config.representation if run.two_stage else "gray"
+    depth = raymatch.depth_fn(run.stage1) if HIST_LEARNED in methods else None
+    layout_sign = ds.frames.layout.ray_sign
+    bar = tqdm(total=sum(len(s.frame_ids) for s in seqs), desc=f"track {ds.frames.split}", unit="frame",
+               disable=not progress, dynamic_ncols=True)
+    for chunk in _chunks(seqs, batch_size):
+        cs = [seqs[i] for i in chunk]
+        res = float(cs[0].resolution)
+        scenes = [ds.frames.scenes[s.scene_index] for s in cs]
+        grays = [ds.frames.maps(s.scene_index, "gray") for s in cs]
+        frees = [free_space(g, sc.dir, res) for g, sc in zip(grays, scenes)]
+        full = pad_stack([refiner_source(ds.frames, s.scene_index, representation)[..., None].astype(np.float32)
+                           for s in cs], 255.0 if representation == "gray" else float(floorplan.LABEL_OTHER))
+        free = pad_stack(frees, False)
+        grids = None
+        if HIST_LEARNED in methods or HIST_ORACLE in methods or ray_cf2loc:
+            rcfg = hcfg.raymatch
+            tables = [raymatch.cached_table(g, res, rcfg, sc.name, raymatch.table_grid(g, res, rcfg, sc.name),
+                                            raymatch_cache) for g, sc in zip(grays, scenes)]
+            grids = histogram.stack_grids(tables, frees)
+        fn = _cf2loc_fn(run.stage1, run.refiner if run.two_stage else None, sampler, cfg, res, layout_sign)
+        hfn = _histogram_fn(hcfg)
+        state, beliefs = None, {m: None for m in (HIST_LEARNED, HIST_ORACLE)}
+        res_b = jnp.full((len(cs),), res, jnp.float32)
+        for k, batch in enumerate(_frames(ds, run, chunk, batch_size)):
+            odo_m = None if k == 0 else jnp.asarray(np.stack([s.odometry[k - 1] for s in cs]), jnp.float32)
+            if CF2LOC in methods:
+                inputs = particle.FrameInputs(jnp.asarray(batch["image"]), jnp.asarray(batch["floorplan"]),
+                                              jnp.asarray(batch["wh"]), jnp.asarray(batch["resolution"]),
+                                              jnp.asarray(full), jnp.asarray(free), grids if ray_cf2loc else None)
+                odo_px = None if odo_m is None else odo_m.at[:, :2].divide(res)
+                key = jax.random.fold_in(jax.random.PRNGKey(seed), k)
+                key = jax.random.fold_in(key, chunk[0])
+                (state, fo), ms = _timed(fn, variables, state, odo_px, inputs, key)
+                rec = out[CF2LOC]
+                rec["pose"][chunk, k], rec["coarse"][chunk, k] = np.asarray(fo.pose), np.asarray(fo.coarse)
+                rec["confidence"][chunk, k], rec["num_modes"][chunk, k] = np.asarray(fo.confidence), np.asarray(fo.num_modes)
+                rec["frame_ms"][chunk, k] = ms / len(cs)
+                if "particles" in rec:
+                    rec["particles"][chunk, k] = np.asarray(state.particles)
+            for m in (HIST_LEARNED, HIST_ORACLE):
+                if m not in methods:
+                    continue
+                t0 = time.perf_counter()
+                if m == HIST_ORACLE:
+                    d = np.asarray(batch["depth"])
+                else:
+                    d = np.asarray(jax.device_get(depth(run.stage1_vars, jnp.asarray(batch["image"]))))
+                rays = jnp.asarray(raymatch.depth_to_rays(d, hcfg.raymatch, layout_sign), jnp.float32)
+                (beliefs[m], pose, conf), ms = _timed(hfn, beliefs[m], odo_m, rays, grids, res_b)
+                ms += 1e3 * (time.perf_counter() - t0) - ms  # the depth head and rays count too
+                rec = out[m]
+                rec["pose"][chunk, k] = rec["coarse"][chunk, k] = np.asarray(pose)
+                rec["confidence"][chunk, k] = np.asarray(conf)
+                rec["num_modes"][chunk, k] = 1
+                rec["frame_ms"][chunk, k] = ms / len(cs)
+            bar.update(len(cs))
+    bar.close()
+    true = np.stack([s.true_poses for s in seqs])
+    common = dict(names=[s.name for s in seqs], true=true, resolution=np.array([s.resolution for s in seqs]),
+                  kidnap=np.array([-1 if s.kidnap_frame is None else s.kidnap_frame for s in seqs]),
+                  symmetric=np.array([_symmetric(ds.frames.scenes[s.scene_index].dir) for s in seqs]))
+    return {m: Tracks(**common, **out[m]) for m in methods}

@@ -1,0 +1,150 @@
+"""``python -m cf2loc_jax.track --checkpoint RUN SEQUENCE_DIR [--out DIR]``: track one camera walk.
+
+``SEQUENCE_DIR`` is one sequence folder (docs/sequences.md: photos in frame order, odometry.txt, the
+floorplan; poses_map.txt when the truth is known). Writes ``DIR/poses.jsonl`` (per frame: the pose
+in metres and pixels, the estimate before the refiner, the confidence, whether it passes a
+calibrated threshold, the number of modes, the latency), ``DIR/trajectory.png`` (truth and
+estimate over the floorplan) and ``DIR/particles.gif`` (the particles frame by frame).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from typing import Any
+
+import cv2
+import numpy as np
+from PIL import Image
+
+from cf2loc_jax.core import validate
+from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
+from cf2loc_jax.data.sequences import open_sequences
+from cf2loc_jax.evaluation import metrics, viz
+from cf2loc_jax.localization.inference import load_run
+from cf2loc_jax.tracking.evaluate import tracker_configs
+from cf2loc_jax.tracking.run import CF2LOC, Tracks, run_sequences
+
+GIF_FRAME_MS = 500
+PICTURE_SIDE_PX = 700
+TRUE_COLOR, EST_COLOR = viz.TRUE, viz.PRED
+
+
+def _polyline(img: np.ndarray, poses: np.ndarray, scale: float, color, thickness: int) -> None:
+    pts = np.round(np.asarray(poses)[:, :2] * scale).astype(np.int32)
+    cv2.polylines(img, [pts], False, color, thickness, cv2.LINE_AA)
+    for p in pts:
+        cv2.circle(img, (int(p[0]), int(p[1])), thickness + 1, color, -1, cv2.LINE_AA)
+
+
+def trajectory_picture(map_img: np.ndarray, resolution: float, est: np.ndarray, true: np.ndarray | None) -> np.ndarray:
+    """The floorplan with the estimated path (red, last pose as an arrow) and the true one (green)."""
+    img = viz.draw_localization(map_img, resolution, pose=est[-1], true_pose=None if true is None else true[-1],
+                                max_side=PICTURE_SIDE_PX)
+    h, w = np.asarray(map_img).shape[:2]
+    scale = PICTURE_SIDE_PX / max(h, w)
+    if true is not None:
+        _polyline(img, true, scale, TRUE_COLOR, 2)
+    _polyline(img, est, scale, EST_COLOR, 2)
+    viz.caption(img, "estimate (red), truth (green)", 8, 18)
+    return img
+
+
+def animation_frames(map_img: np.ndarray, photos: list[np.ndarray], t: Tracks) -> list[np.ndarray]:
+    """One picture per frame: the photo above the floorplan with the particles, estimate and truth."""
+    out = []
+    for k, photo in enumerate(photos):
+        img = viz.draw_localization(map_img, float(t.resolution[0]), particles=t.particles[0, k], pose=t.pose[0, k],
+                                    true_pose=t.true[0, k] if np.isfinite(t.true[0, k]).all() else None,
+                                    photo=photo, max_side=PICTURE_SIDE_PX)
+        viz.caption(img, f"frame {k + 1}/{len(photos)}  confidence {t.confidence[0, k]:.2f}", 8, img.shape[0] - 8)
+        out.append(img)
+    return out
+
+
+def write_gif(path: str, frames: list[np.ndarray]) -> None:
+    """An animated GIF, written through a temporary file."""
+    tmp = path + ".tmp"
+    images = [Image.fromarray(np.asarray(f, np.uint8)) for f in frames]
+    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=GIF_FRAME_MS, loop=0)
+    os.replace(tmp, path)
+
+
+def records(t: Tracks, threshold: float | None, has_truth: bool) -> list[dict[str, Any]]:
+    res = float(t.resolution[0])
+    out = []
+    xy, th = metrics.pose_errors(t.pose[0], t.true[0], res) if has_truth else (None, None)
+    for k in range(t.pose.shape[1]):
+        p = t.pose[0, k]
+        rec = {"frame": k, "pose": {"x_m": float(p[0]) * res, "y_m": float(p[1]) * res,
+                                    "theta_deg": math.degrees(float(p[2]))},
+               "pose_px": [float(v) for v in p], "coarse_px": [float(v) for v in t.coarse[0, k]],
+               "confidence": float(t.confidence[0, k]), "num_modes": int(t.num_modes[0, k]),
+               "latency_ms": float(t.frame_ms[0, k])}
+        if threshold is not None:
+            rec["confident"] = bool(t.confidence[0, k] >= threshold)
+        if has_truth:
+            rec.update(true_px=[float(v) for v in t.true[0, k]], xy_error_m=float(xy[k]), theta_error_deg=float(th[k]))
+        out.append(rec)
+    return out
+
+
+def read_threshold(path: str | None) -> float | None:
+    """The CF2Loc confidence threshold from an ``evaluate --sequences`` summary.json."""
+    if not path:
+        return None
+    try:
+        with open(path) as f:
+            value = json.load(f)["settings"]["thresholds"][CF2LOC]  # evaluate --sequences writes it
+    except (OSError, ValueError, KeyError, TypeError):
+        raise InputError("not an evaluate --sequences summary.json with a CF2Loc threshold", path) from None
+    return None if value is None else float(value)
+
+
+def track_folder(checkpoint: str, seq_dir: str, out_dir: str, overrides: tuple[str, ...] = (), seed: int = 0,
+                 calibration: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
+    """Track the walk in ``seq_dir`` and write the pose records and pictures to ``out_dir``."""
+    threshold = read_threshold(calibration)
+    cfg, hcfg = tracker_configs(overrides)
+    ds = open_sequences(seq_dir)
+    run = load_run(checkpoint)
+    t = run_sequences(ds, run, (CF2LOC,), cfg, hcfg, batch_size=1, seed=seed, progress=progress,
+                      keep_particles=True)[CF2LOC]
+    has_truth = bool(np.isfinite(t.true).all())
+    os.makedirs(out_dir, exist_ok=True)
+    recs = records(t, threshold, has_truth)
+    tmp = os.path.join(out_dir, "poses.jsonl.tmp")
+    with open(tmp, "w") as f:
+        f.writelines(json.dumps(r) + "\n" for r in recs)
+    os.replace(tmp, os.path.join(out_dir, "poses.jsonl"))
+    scene = ds.sequences[0].scene_index
+    map_img = ds.frames.maps(scene, "file")
+    viz.write_png(os.path.join(out_dir, "trajectory.png"),
+                  trajectory_picture(map_img, float(t.resolution[0]), t.pose[0], t.true[0] if has_truth else None))
+    photos = [ds.frames.read_image(int(i)) for i in ds.sequences[0].frame_ids]
+    write_gif(os.path.join(out_dir, "particles.gif"), animation_frames(map_img, photos, t))
+    return recs
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(prog="python -m cf2loc_jax.track", description="Track a camera walk through a floorplan.")
+    p.add_argument("sequence", help="one sequence folder (docs/sequences.md)")
+    p.add_argument("--checkpoint", required=True, help="a refiner run (or a stage-1 run: no refinement)")
+    p.add_argument("--out", default=None, help="output folder (default: SEQUENCE/track)")
+    p.add_argument("--calibration", default=None,
+                   help="summary.json of an evaluate --sequences run: marks frames above its confidence threshold")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+@cli
+def main(argv: list[str] | None = None) -> None:
+    args, overrides = build_parser().parse_with_overrides(argv)
+    out = args.out or os.path.join(args.sequence, "track")
+    validate.output_dir(out, "--out")
+    recs = track_folder(args.checkpoint, args.sequence, out, tuple(overrides), args.seed, args.calibration,
+                        not args.no_progress)
+    last = recs[-1]
+    print(json.dumps({"frames": len(recs), "last": last, "out": out}, indent=1))
