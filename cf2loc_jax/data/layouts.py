@@ -63,7 +63,7 @@ import logging
 import math
 import os
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 import yaml
@@ -490,8 +490,11 @@ def scan_split(
     split_file: str | os.PathLike | None = None,
     resolution: float | None = None,
     progress: Callable[[Iterable[str]], Iterable[str]] | None = None,
-) -> tuple[list[Scene], list[str], list[Problem]]:
-    """Scan every scene of ``split``: usable scenes, listed scenes without a folder, problems."""
+    scan: Callable[..., tuple[Any, list[Problem]]] | None = None,
+) -> tuple[list[Any], list[str], list[Problem]]:
+    """Scan every scene of ``split``: usable scenes, listed scenes without a folder, problems.
+    ``scan(root, name, layout, resolution)`` reads one folder (default :func:`scan_scene`; the
+    sequence reader passes its own)."""
     root = Path(root)
     if not root.is_dir():
         raise InputError("dataset root is not a folder", root)
@@ -502,14 +505,14 @@ def scan_split(
     if split not in splits:
         raise InputError(f"split {split!r} not defined (it has {', '.join(splits) or 'none'})", split_path)
     names = splits[split]
-    scenes: list[Scene] = []
+    scenes: list[Any] = []
     missing: list[str] = []
     problems: list[Problem] = []
     for name in progress(names) if progress else names:
         if not (root / name).is_dir():
             missing.append(name)
             continue
-        scene, found = scan_scene(root, name, layout, resolution)
+        scene, found = (scan or scan_scene)(root, name, layout, resolution)
         problems += found
         if scene is not None:
             scenes.append(scene)

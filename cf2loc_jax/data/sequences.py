@@ -41,7 +41,7 @@ from cf2loc_jax.floorplan import rays
 from cf2loc_jax.floorplan.geometry import polygon_mask
 from cf2loc_jax.data.layouts import (
     WALL_GRAY_BELOW, FrameDataset, Layout, Problem, Scene, get_layout, image_size, list_images, pose_problems,
-    read_splits, scan_scene,
+    scan_scene, scan_split,
 )
 
 ODOMETRY_FILE = "odometry.txt"
@@ -235,27 +235,7 @@ def scan_sequences(
     resolution: float | None = None, progress: Callable[[Iterable[str]], Iterable[str]] | None = None,
 ) -> tuple[list[ScannedSequence], list[str], list[Problem]]:
     """Scan every sequence of ``split``: usable ones, listed folders that are missing, problems."""
-    root = Path(root)
-    if not root.is_dir():
-        raise InputError("sequence root is not a folder", root)
-    if resolution is not None:
-        validate.positive(resolution, "resolution")
-    split_path = Path(split_file) if split_file is not None else root / "split.yaml"
-    splits = read_splits(split_path)
-    if split not in splits:
-        raise InputError(f"split {split!r} not defined (it has {', '.join(splits) or 'none'})", split_path)
-    found: list[ScannedSequence] = []
-    missing: list[str] = []
-    problems: list[Problem] = []
-    for name in progress(splits[split]) if progress else splits[split]:
-        if not (root / name).is_dir():
-            missing.append(name)
-            continue
-        seq, bad = scan_sequence(root, name, layout, resolution)
-        problems += bad
-        if seq is not None:
-            found.append(seq)
-    return found, missing, problems
+    return scan_split(root, layout, split, split_file, resolution, progress, scan=scan_sequence)
 
 
 # --------------------------------------------------------------------------- checks

@@ -4,7 +4,9 @@ recovery, latency and a calibrated confidence, for every method on the same traj
 ``python -m cf2loc_jax.evaluate --sequences ROOT --checkpoint RUN --split test --out DIR`` writes
 ``DIR/results.md``, ``summary.json``, ``tracks.jsonl`` (one line per sequence and frame) and
 ``recall_vs_frame.png``. Houses with a symmetric twin (no method can tell the twins apart) are
-reported apart from the others. The confidence threshold is fitted on the validation split's
+reported apart from the others. A walk is a success when its estimate converges (is within 1 m +
+30 deg from some frame on to the end) at least :data:`SUCCESS_MIN_FRAMES` frames before its end. The
+confidence threshold is fitted on the validation split's
 sequences (``--calibrate-on val``): the smallest confidence at which at least
 :data:`CONFIDENT_PRECISION` of the validation frames are within 1 m + 30 deg.
 """
@@ -30,6 +32,7 @@ from cf2loc_jax.tracking.run import CF2LOC, HIST_LEARNED, HIST_ORACLE, METHODS, 
 THRESHOLDS = {"0.5m": (0.5, 180.0), "1m": (1.0, 180.0), "1m_30deg": (1.0, 30.0)}
 REPORT_FRAMES = (1, 2, 4, 8, 16)  # 1-based frame indices of the table (plus the last frame)
 CONFIDENT_PRECISION = 0.9
+SUCCESS_MIN_FRAMES = 4  # success: within 1 m + 30 deg over at least the last this many frames
 LABELS = {CF2LOC: "CF²Loc tracking", HIST_LEARNED: "histogram filter, depth head",
           HIST_ORACLE: "histogram filter, true depth40 (oracle)"}
 GROUPS = ("others", "twins", "all", "kidnapped")  # all = others + twins; kidnapped walks apart
@@ -68,7 +71,7 @@ def group_summary(t: Tracks, mask: np.ndarray, threshold: float | None) -> dict[
     n_frames = h["1m"].shape[1]
     curve = {k: [_with_interval(v[:, f]) for f in range(n_frames)] for k, v in h.items()}
     conv = converged_at(h["1m_30deg"])
-    ok = conv >= 0
+    ok = (conv >= 0) & (conv <= n_frames - min(SUCCESS_MIN_FRAMES, n_frames))
     xy, th = metrics.pose_errors(t.pose[mask], t.true[mask], t.resolution[mask, None])
     after = np.arange(n_frames)[None, :] >= np.where(ok, conv, n_frames)[:, None]
     warm = t.frame_ms[mask][:, 1:]

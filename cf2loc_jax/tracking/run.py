@@ -158,23 +158,26 @@ def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...],
     representation = run.refiner.config.representation if run.two_stage else "gray"
     depth = raymatch.depth_fn(run.stage1) if HIST_LEARNED in methods else None
     layout_sign = ds.frames.layout.ray_sign
+    fill = 255.0 if representation == "gray" else float(floorplan.LABEL_OTHER)
+    grays = [ds.frames.maps(s.scene_index, "gray") for s in seqs]
+    frees = [free_space(g, ds.frames.scenes[s.scene_index].dir, float(s.resolution)) for g, s in zip(grays, seqs)]
+    fulls = [refiner_source(ds.frames, s.scene_index, representation)[..., None].astype(np.float32) for s in seqs]
+    tables = None
+    if HIST_LEARNED in methods or HIST_ORACLE in methods or ray_cf2loc:
+        rcfg = hcfg.raymatch
+        tables = []
+        for g, s in zip(grays, seqs):
+            name = ds.frames.scenes[s.scene_index].name
+            grid = raymatch.table_grid(g, float(s.resolution), rcfg, name)
+            tables.append(raymatch.cached_table(g, float(s.resolution), rcfg, name, grid, raymatch_cache))
     bar = tqdm(total=sum(len(s.frame_ids) for s in seqs), desc=f"track {ds.frames.split}", unit="frame",
                disable=not progress, dynamic_ncols=True)
-    for chunk in _chunks(seqs, batch_size):
+    for chunk in _chunks(seqs, batch_size):  # rasters and tables padded to the chunk's largest
         cs = [seqs[i] for i in chunk]
         res = float(cs[0].resolution)
-        scenes = [ds.frames.scenes[s.scene_index] for s in cs]
-        grays = [ds.frames.maps(s.scene_index, "gray") for s in cs]
-        frees = [free_space(g, sc.dir, res) for g, sc in zip(grays, scenes)]
-        full = pad_stack([refiner_source(ds.frames, s.scene_index, representation)[..., None].astype(np.float32)
-                           for s in cs], 255.0 if representation == "gray" else float(floorplan.LABEL_OTHER))
-        free = pad_stack(frees, False)
-        grids = None
-        if HIST_LEARNED in methods or HIST_ORACLE in methods or ray_cf2loc:
-            rcfg = hcfg.raymatch
-            tables = [raymatch.cached_table(g, res, rcfg, sc.name, raymatch.table_grid(g, res, rcfg, sc.name),
-                                            raymatch_cache) for g, sc in zip(grays, scenes)]
-            grids = histogram.stack_grids(tables, frees)
+        full = pad_stack([fulls[i] for i in chunk], fill)
+        free = pad_stack([frees[i] for i in chunk], False)
+        grids = None if tables is None else histogram.stack_grids([tables[i] for i in chunk], [frees[i] for i in chunk])
         fn = _cf2loc_fn(run.stage1, run.refiner if run.two_stage else None, sampler, cfg, res, layout_sign)
         hfn = _histogram_fn(hcfg)
         state, beliefs = None, {m: None for m in (HIST_LEARNED, HIST_ORACLE)}
@@ -186,12 +189,12 @@ def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...],
                                               jnp.asarray(batch["wh"]), jnp.asarray(batch["resolution"]),
                                               jnp.asarray(full), jnp.asarray(free), grids if ray_cf2loc else None)
                 odo_px = None if odo_m is None else odo_m.at[:, :2].divide(res)
-                key = jax.random.fold_in(jax.random.PRNGKey(seed), k)
-                key = jax.random.fold_in(key, chunk[0])
+                key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), k), chunk[0])
                 (state, fo), ms = _timed(fn, variables, state, odo_px, inputs, key)
                 rec = out[CF2LOC]
                 rec["pose"][chunk, k], rec["coarse"][chunk, k] = np.asarray(fo.pose), np.asarray(fo.coarse)
-                rec["confidence"][chunk, k], rec["num_modes"][chunk, k] = np.asarray(fo.confidence), np.asarray(fo.num_modes)
+                rec["confidence"][chunk, k] = np.asarray(fo.confidence)
+                rec["num_modes"][chunk, k] = np.asarray(fo.num_modes)
                 rec["frame_ms"][chunk, k] = ms / len(cs)
                 if "particles" in rec:
                     rec["particles"][chunk, k] = np.asarray(state.particles)
@@ -204,8 +207,8 @@ def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...],
                 else:
                     d = np.asarray(jax.device_get(depth(run.stage1_vars, jnp.asarray(batch["image"]))))
                 rays = jnp.asarray(raymatch.depth_to_rays(d, hcfg.raymatch, layout_sign), jnp.float32)
-                (beliefs[m], pose, conf), ms = _timed(hfn, beliefs[m], odo_m, rays, grids, res_b)
-                ms += 1e3 * (time.perf_counter() - t0) - ms  # the depth head and rays count too
+                beliefs[m], pose, conf = jax.block_until_ready(hfn(beliefs[m], odo_m, rays, grids, res_b))
+                ms = 1e3 * (time.perf_counter() - t0)  # the depth head and the rays count too
                 rec = out[m]
                 rec["pose"][chunk, k] = rec["coarse"][chunk, k] = np.asarray(pose)
                 rec["confidence"][chunk, k] = np.asarray(conf)

@@ -27,7 +27,7 @@ from cf2loc_jax.tracking.evaluate import tracker_configs
 from cf2loc_jax.tracking.run import CF2LOC, Tracks, run_sequences
 
 GIF_FRAME_MS = 500
-PICTURE_SIDE_PX = 700
+PICTURE_SIDE_PX = 700  # default longest side of the pictures (the floorplan part)
 TRUE_COLOR, EST_COLOR = viz.TRUE, viz.PRED
 
 
@@ -38,12 +38,13 @@ def _polyline(img: np.ndarray, poses: np.ndarray, scale: float, color, thickness
         cv2.circle(img, (int(p[0]), int(p[1])), thickness + 1, color, -1, cv2.LINE_AA)
 
 
-def trajectory_picture(map_img: np.ndarray, resolution: float, est: np.ndarray, true: np.ndarray | None) -> np.ndarray:
+def trajectory_picture(map_img: np.ndarray, resolution: float, est: np.ndarray, true: np.ndarray | None,
+                       side_px: int = PICTURE_SIDE_PX) -> np.ndarray:
     """The floorplan with the estimated path (red, last pose as an arrow) and the true one (green)."""
     img = viz.draw_localization(map_img, resolution, pose=est[-1], true_pose=None if true is None else true[-1],
-                                max_side=PICTURE_SIDE_PX)
+                                max_side=side_px)
     h, w = np.asarray(map_img).shape[:2]
-    scale = PICTURE_SIDE_PX / max(h, w)
+    scale = side_px / max(h, w)
     if true is not None:
         _polyline(img, true, scale, TRUE_COLOR, 2)
     _polyline(img, est, scale, EST_COLOR, 2)
@@ -51,13 +52,14 @@ def trajectory_picture(map_img: np.ndarray, resolution: float, est: np.ndarray, 
     return img
 
 
-def animation_frames(map_img: np.ndarray, photos: list[np.ndarray], t: Tracks) -> list[np.ndarray]:
+def animation_frames(map_img: np.ndarray, photos: list[np.ndarray], t: Tracks,
+                     side_px: int = PICTURE_SIDE_PX) -> list[np.ndarray]:
     """One picture per frame: the photo above the floorplan with the particles, estimate and truth."""
     out = []
     for k, photo in enumerate(photos):
         img = viz.draw_localization(map_img, float(t.resolution[0]), particles=t.particles[0, k], pose=t.pose[0, k],
                                     true_pose=t.true[0, k] if np.isfinite(t.true[0, k]).all() else None,
-                                    photo=photo, max_side=PICTURE_SIDE_PX)
+                                    photo=photo, max_side=side_px)
         viz.caption(img, f"frame {k + 1}/{len(photos)}  confidence {t.confidence[0, k]:.2f}", 8, img.shape[0] - 8)
         out.append(img)
     return out
@@ -103,7 +105,8 @@ def read_threshold(path: str | None) -> float | None:
 
 
 def track_folder(checkpoint: str, seq_dir: str, out_dir: str, overrides: tuple[str, ...] = (), seed: int = 0,
-                 calibration: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
+                 calibration: str | None = None, progress: bool = True,
+                 side_px: int = PICTURE_SIDE_PX) -> list[dict[str, Any]]:
     """Track the walk in ``seq_dir`` and write the pose records and pictures to ``out_dir``."""
     threshold = read_threshold(calibration)
     cfg, hcfg = tracker_configs(overrides)
@@ -121,9 +124,10 @@ def track_folder(checkpoint: str, seq_dir: str, out_dir: str, overrides: tuple[s
     scene = ds.sequences[0].scene_index
     map_img = ds.frames.maps(scene, "file")
     viz.write_png(os.path.join(out_dir, "trajectory.png"),
-                  trajectory_picture(map_img, float(t.resolution[0]), t.pose[0], t.true[0] if has_truth else None))
+                  trajectory_picture(map_img, float(t.resolution[0]), t.pose[0], t.true[0] if has_truth else None,
+                                     side_px))
     photos = [ds.frames.read_image(int(i)) for i in ds.sequences[0].frame_ids]
-    write_gif(os.path.join(out_dir, "particles.gif"), animation_frames(map_img, photos, t))
+    write_gif(os.path.join(out_dir, "particles.gif"), animation_frames(map_img, photos, t, side_px))
     return recs
 
 
@@ -135,6 +139,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--calibration", default=None,
                    help="summary.json of an evaluate --sequences run: marks frames above its confidence threshold")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--picture-px", type=int, default=PICTURE_SIDE_PX, help="longest side of the floorplan in the pictures")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -144,7 +149,8 @@ def main(argv: list[str] | None = None) -> None:
     args, overrides = build_parser().parse_with_overrides(argv)
     out = args.out or os.path.join(args.sequence, "track")
     validate.output_dir(out, "--out")
+    validate.at_least(args.picture_px, 64, "--picture-px")
     recs = track_folder(args.checkpoint, args.sequence, out, tuple(overrides), args.seed, args.calibration,
-                        not args.no_progress)
+                        not args.no_progress, args.picture_px)
     last = recs[-1]
     print(json.dumps({"frames": len(recs), "last": last, "out": out}, indent=1))
