@@ -4,10 +4,30 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import pytest
 
 from cf2loc_jax.core import configlib
 from cf2loc_jax.models import experiment
+
+
+# A softmax is invariant to a constant added to all its logits: attention's to the keys' bias (alone,
+# or the middle third of a packed q/k/v bias) and to the last bias of the relative-position bias MLP,
+# the refiner's heatmap cross-entropy to the heatmap head's last bias. No loss depends on them: their
+# gradients are rounding noise, which AdamW's normalisation turns into full-size steps, so training
+# runs (and AdamW steps) of two implementations are compared without them.
+KEY_BIAS = ("['key']['bias']", "['relative_bias']['fc2']['bias']", "['heatmap_head']['fc2']['bias']")
+PACKED_QKV_BIAS = "['in_proj_bias']"
+
+
+def softmax_invariant(name: str, size: int) -> np.ndarray:
+    """A mask of the elements of parameter ``name`` that no loss depends on (see above)."""
+    mask = np.zeros(size, bool)
+    if name.endswith(KEY_BIAS):
+        mask[:] = True
+    elif name.endswith(PACKED_QKV_BIAS):
+        mask[size // 3:2 * size // 3] = True
+    return mask
 
 
 def tiny_config(root: str, **overrides):

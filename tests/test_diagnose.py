@@ -15,7 +15,7 @@ import pytest
 from cf2loc_jax.core import geometry
 from cf2loc_jax.models import experiment
 from cf2loc_jax.studies import diagnose
-from cf2loc_jax.training import train as train_lib
+from cf2loc_jax.training import init as train_init
 from cf2loc_jax.models.encoders.map_encoder import METRIC_CONVENTION
 from tests.conftest import tiny_config
 
@@ -48,7 +48,7 @@ def test_probe_sees_every_attention_and_measures_locality(tiny_dataset):
     and the probe's entropy and distance show it."""
     config = tiny_config(tiny_dataset, **{"model.coordinate_convention": METRIC_CONVENTION})
     model = experiment.build_model(config)
-    variables = train_lib.init_variables(model, config, jax.random.key(0))
+    variables = train_init.init_variables(model, config, jax.random.key(0))
     b = experiment.example_batch(config, 2)
     wh = jnp.asarray([[800.0, 800.0], [800.0, 800.0]])  # 16 m x 16 m maps
     res = jnp.asarray([0.02, 0.02])

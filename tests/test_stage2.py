@@ -16,6 +16,7 @@ from cf2loc_jax.evaluation import evaluate
 from cf2loc_jax.localization import inference
 from cf2loc_jax.models import experiment
 from cf2loc_jax.training import train
+from cf2loc_jax.training import init as train_init
 from cf2loc_jax.weights import checkpoints
 from cf2loc_jax.data.pipeline import stage2_loader
 from cf2loc_jax.core.errors import InputError
@@ -42,7 +43,7 @@ def test_refiner_run_directory(trained_refiner, trained_run):
 def test_refiner_learns_a_fixed_batch(trained_run):
     """The refiner's loss falls on one batch of jittered candidates (stage 1 frozen)."""
     c = tiny_refiner_config(trained_run[0], **{"data.rot90_p": 0.0})
-    c, stage1 = train.with_stage1(c, str(trained_run[0]))
+    c, stage1 = train_init.with_stage1(c, str(trained_run[0]))
     task = train.make_task(c, stage1)
     state, tx = train.create_state(task.model, c, jax.random.PRNGKey(0), 10)
     mesh = sharding.make_mesh(1)
@@ -57,7 +58,7 @@ def test_refiner_learns_a_fixed_batch(trained_run):
     assert float(logs["loss"]) < 0.6 * float(first["loss"])
     assert float(logs["heatmap_loss"]) < float(first["heatmap_loss"])
     # The stage-1 variables were not touched (they are an input, not a trained parameter).
-    again = train.with_stage1(c, str(trained_run[0]))[1][2]
+    again = train_init.with_stage1(c, str(trained_run[0]))[1][2]
     jax.tree.map(np.testing.assert_array_equal, task.frozen, again)
 
 
@@ -139,7 +140,7 @@ def test_hard_negatives_only_in_training_and_masked(trained_run):
     from cf2loc_jax.models import refiner
 
     c = tiny_refiner_config(trained_run[0], **{"data.jitter_negative_p": 0.5, "data.batch_size": 24})
-    c, _ = train.with_stage1(c, str(trained_run[0]))
+    c, _ = train_init.with_stage1(c, str(trained_run[0]))
     ds = experiment.open_split(c, "train", progress=False)
     with stage2_loader(ds, experiment.data_config(c), training=True) as loader:
         b = next(loader)

@@ -18,6 +18,7 @@ from cf2loc_jax.core import sharding
 from cf2loc_jax.evaluation import evaluate
 from cf2loc_jax.models import experiment
 from cf2loc_jax.training import train
+from cf2loc_jax.training import init as train_init
 from cf2loc_jax.data.pipeline import stage1_loader
 from cf2loc_jax.localization.inference import SamplerConfig, query_keys
 from conftest import tiny_config
@@ -121,7 +122,7 @@ def test_resume_continues_with_the_same_metrics(tiny_dataset, tmp_path):
 def tiny_model(tiny_dataset):
     c = tiny_config(tiny_dataset)
     model = experiment.build_model(c)
-    variables = train.init_variables(model, c, jax.random.PRNGKey(0))
+    variables = train_init.init_variables(model, c, jax.random.PRNGKey(0))
     batch = _first_batch(c, "test")
     return c, model, variables, batch
 
@@ -162,7 +163,7 @@ def test_one_step_on_eight_devices_equals_one_device(tiny_dataset, tmp_path):
 def test_depth_head_adds_an_auxiliary_loss_that_reaches_the_image_encoder(tiny_dataset):
     c = tiny_config(tiny_dataset, **{"model.depth_head": True, "train.depth_loss_weight": 2.0})
     model = experiment.build_model(c)
-    variables = train.init_variables(model, c, jax.random.PRNGKey(0))
+    variables = train_init.init_variables(model, c, jax.random.PRNGKey(0))
     assert "depth_head" in variables["params"]
     batch = jax.tree.map(jnp.asarray, _first_batch(c))
     grad_fn = jax.jit(jax.grad(lambda p: train.stage1_loss(model, p, variables["batch_stats"], batch,
@@ -177,5 +178,5 @@ def test_depth_head_adds_an_auxiliary_loss_that_reaches_the_image_encoder(tiny_d
     np.testing.assert_allclose(logs["depth_l1"], jnp.mean(jnp.abs(depth - batch["depth"])), rtol=1e-5)
     assert float(jnp.abs(grads["depth_head"]["kernel"]).max()) > 0
     # Without the head (the official model) there is no such parameter and no such term.
-    plain = train.init_variables(experiment.build_model(tiny_config(tiny_dataset)), c, jax.random.PRNGKey(0))
+    plain = train_init.init_variables(experiment.build_model(tiny_config(tiny_dataset)), c, jax.random.PRNGKey(0))
     assert "depth_head" not in plain["params"]

@@ -16,6 +16,12 @@ cf2loc_jax.bench.train_step [--quick]`` prints the same JSON.
   the median of per-round ratios; ``others_cpu_share``: the CPU time other processes took
   meanwhile (:class:`cf2loc_jax.bench.OthersCPU`). Weights: random on both sides (speed does
   not depend on them).
+- ``ours_cached``: the same step reading the feature cache (``cf2loc_jax.cache``: the frozen ViT's
+  output on the token grid instead of the photo), in the same rounds; ``official_vs_cached`` and
+  ``cached_vs_uncached`` are paired ratios. ``cache``: its build throughput (the frozen path alone),
+  bytes per photo and random reads per second from an fp32 and a bf16 store, against the cached
+  step's samples/s, the Structured3D train split's size projected from the measured bytes, and
+  ``bf16_effect``: the loss and gradient of one step from bf16-rounded features against fp32.
 - ``costs``: XLA's view of the compiled programs (``memory_analysis``: temporaries = the
   activations kept for the backward pass and other scratch; ``cost_analysis``: FLOPs) of our
   step with the backbone frozen (the default), the same step with
@@ -62,12 +68,21 @@ QUICK_OVERRIDES = (  # a 2-layer ViT of width 32 on 28x42 photos: compiles in se
     "--config.model.feature_dim=32", "--config.model.num_heads=2", "--config.model.map_feature_dim=16",
     "--config.model.image_token_grid=[2, 3]",
 )
+CACHE_FRAMES = 64  # frames of the benchmark's feature store
+S3D_TRAIN_FRAMES = 76_860  # projected: the official test's 6,405 frames / 250 scenes x 3,000 train scenes
 MAX_BACKWARD_FACTOR = 3.0  # a backward pass costs about 2x its forward in FLOPs (+ the optimizer)
 
 HEADLINE = (
     ("training step, ours (s3d.py, batch 8)", "results/step/ours/median_ms", "ms", ""),
     ("training step, official Lightning", "results/step/official/median_ms", "ms", ""),
     ("official / ours, training step", "results/step/official_vs_ours", "x", ""),
+    ("training step, ours from the feature cache", "results/step/ours_cached/median_ms", "ms", ""),
+    ("official / ours cached, training step", "results/step/official_vs_cached", "x", "target >= 10"),
+    ("uncached / cached, training step", "results/step/cached_vs_uncached", "x", ""),
+    ("cache build (frozen ViT forward)", "results/cache/build_photos_per_s", "photos/s", ""),
+    ("cache per photo, fp32 / bf16", "results/cache/float32/bytes_per_photo", "B", ""),
+    ("cache reads / cached step, bf16", "results/cache/bfloat16/reads_vs_cached_step", "x", "must be > 1"),
+    ("bf16 store: gradient change, relative", "results/cache/bf16_effect/grad_rel_diff", "", ""),
     ("other processes' CPU share, training step", "results/step/others_cpu_share", "", "0 = machine idle"),
     ("step temporaries, frozen ViT", "results/costs/frozen/temp_size_mb", "MB", ""),
     ("step temporaries, ViT trained", "results/costs/unfrozen/temp_size_mb", "MB", ""),
@@ -201,6 +216,75 @@ def step_costs(batch: int, overrides: tuple[str, ...] = ()) -> tuple[dict, Calla
     return out, one
 
 
+def bf16_effect(loss_fn, variables: dict, cached: dict) -> dict:
+    """What a bf16 store changes in one step: the loss and the gradient from features rounded to
+    bfloat16 against float32 (same batch, noise and weights)."""
+    import jax
+    import ml_dtypes
+
+    from cf2loc_jax.data.feature_cache import FIELDS
+
+    grad = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
+    key = jax.random.PRNGKey(0)
+    rounded = dict(cached, **{FIELDS[1]: cached[FIELDS[1]].astype(ml_dtypes.bfloat16).astype(np.float32)})
+    (l32, _), g32 = grad(variables["params"], variables["batch_stats"], cached, key, {})
+    (l16, _), g16 = grad(variables["params"], variables["batch_stats"], rounded, key, {})
+    flat = lambda g: np.concatenate([np.asarray(x, np.float64).ravel() for x in jax.tree.leaves(g)])  # noqa: E731
+    a, b = flat(g32), flat(g16)
+    return {"loss_rel_diff": float(abs(l16 - l32) / abs(l32)), "grad_rel_diff": float(np.linalg.norm(b - a) / np.linalg.norm(a)),
+            "grad_cosine": float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))}
+
+
+def cache_rows(config, host: dict, batch: int, rounds: int) -> tuple[dict, dict]:
+    """The feature cache at ``config``'s size: the cached batch (``host`` with the frozen image path's
+    output instead of the photo) and the cache's own rows: build throughput (the frozen path alone,
+    photos/s), bytes per photo (fp32, bf16; measured on a written store) and the loader's random
+    reads from it (frames/s), with the Structured3D train split projected from the measured size."""
+    import tempfile
+
+    import jax
+
+    from cf2loc_jax.data.feature_cache import FIELDS, FeatureStore, StoreWriter
+    from cf2loc_jax.training import cache
+
+    from cf2loc_jax.models import experiment
+    from cf2loc_jax.training import train
+    from cf2loc_jax.training.init import initial_variables
+
+    model = experiment.build_model(config)
+    variables, _ = initial_variables(model, config, jax.random.PRNGKey(config.seed))
+    path = cache.frozen_path(config, variables=variables)
+    # Photos of noise (not the zeros of the timing batch): features with a spread, for the bf16 effect.
+    image = jax.device_put(np.random.default_rng(1).normal(size=host["image"].shape).astype(np.float32))
+    jax.block_until_ready(path.fn(image))
+    times = []
+    for _ in range(rounds):
+        t = time.perf_counter()
+        feats = np.asarray(jax.block_until_ready(path.fn(image)))
+        times.append(time.perf_counter() - t)
+    cached = {k: v for k, v in host.items() if k != "image"} | {FIELDS[1]: feats}
+    rows: dict[str, Any] = {"shape": list(path.shape), "build_photos_per_s": round(batch / statistics.median(times), 2)}
+    rows["bf16_effect"] = bf16_effect(train.stage1_loss_fn(model, config), variables, cached)
+    rng = np.random.default_rng(0)
+    frames = np.tile(feats, (CACHE_FRAMES // batch, *[1] * len(path.shape)))
+    for dtype in ("float32", "bfloat16"):
+        with tempfile.TemporaryDirectory() as tmp:
+            w = StoreWriter(tmp, {"kind": "bench"}, path.shape, dtype, CACHE_FRAMES)
+            w.begin("train", CACHE_FRAMES, "bench")
+            w.write_shard("train", 0, frames)
+            store = FeatureStore.open(tmp)
+            reader = store.split("train")
+            order = rng.permutation(CACHE_FRAMES)
+            t = time.perf_counter()
+            for i in order:
+                reader[int(i)]
+            rate = CACHE_FRAMES / (time.perf_counter() - t)
+            per = store.bytes_per_frame()
+            rows[dtype] = {"bytes_per_photo": round(per), "reads_per_s": round(rate, 1),
+                           "s3d_train_gb": round(per * S3D_TRAIN_FRAMES / 1e9, 1)}
+    return cached, rows
+
+
 def official_step(official, host: dict) -> Callable[[], Any]:
     """The official training step on ``host`` (module docstring): a callable running one."""
     t, m = official.torch, official.model
@@ -237,7 +321,8 @@ def worker(quick: bool) -> dict:
     host = host_batch(config, batch)
     load_start = os.getloadavg()[0]
     costs, ours = step_costs(batch, overrides)
-    fns = {"ours": ours}
+    cached_host, cache_info = cache_rows(config, host, batch, rounds)
+    fns = {"ours": ours, "ours_cached": our_step(config, cached_host)[0]}
     why_not = official_stage1.available()
     results: dict[str, Any] = {}
     with contextlib.ExitStack() as stack:
@@ -249,13 +334,19 @@ def worker(quick: bool) -> dict:
         with bench.OthersCPU() as others:
             times = bench1.interleaved(fns, rounds, "training step")
     step = {k: bench1._summary(v) for k, v in times.items()}
+    step["cached_vs_uncached"] = round(bench1._paired_ratio(times["ours"], times["ours_cached"]), 3)
+    step["samples_per_s"] = {k: round(batch / (step[k]["median_ms"] / 1e3), 2) for k in times}
     if why_not is None:
         step["official_vs_ours"] = round(bench1._paired_ratio(times["official"], times["ours"]), 3)
-        step["samples_per_s"] = {k: round(batch / (step[k]["median_ms"] / 1e3), 2) for k in ("ours", "official")}
+        step["official_vs_cached"] = round(bench1._paired_ratio(times["official"], times["ours_cached"]), 3)
     else:
         step["official"] = f"not measured: {why_not}"
     step["others_cpu_share"] = others.share
+    for dtype in ("float32", "bfloat16"):  # the loader must outrun the cached step
+        cache_info[dtype]["reads_vs_cached_step"] = round(cache_info[dtype]["reads_per_s"]
+                                                          / step["samples_per_s"]["ours_cached"], 1)
     results["step"] = step
+    results["cache"] = cache_info
     results["costs"] = costs
     results["settings"] = {"cpus": cpus, "threads": len(cpus), "xla_flags": os.environ.get("XLA_FLAGS", ""),
                            "allocator": "glibc, mmap/trim thresholds 1 GiB" if tuned else "glibc default",

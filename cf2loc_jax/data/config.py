@@ -42,6 +42,11 @@ class DataConfig:
     rot90_p: float = 0.5
     rot90_ks: tuple[int, ...] = (1, 2, 3)
 
+    # Training only (ours): a cf2loc_jax.cache store of the train split's frozen image path; the
+    # training stream reads it instead of decoding and encoding the photos (evaluation always reads
+    # the photos). "" = off.
+    feature_cache: str = ""
+
     # Order and batching. Training streams are shuffled per epoch from (seed, epoch) and
     # repeated; evaluation streams are one ordered pass.
     batch_size: int = 8

@@ -34,6 +34,7 @@ import chex
 import grain
 import numpy as np
 
+from cf2loc_jax.data import feature_cache
 from cf2loc_jax.data.config import DataConfig
 from cf2loc_jax.data.layouts import FrameDataset
 from cf2loc_jax.data.transforms import Stage1Transform, Stage2Transform
@@ -44,13 +45,17 @@ STATE_VERSION = 1
 NUM_LABELS = 5
 
 
-def batch_spec(cfg: DataConfig, stage: int, num_rays: int) -> dict[str, tuple[tuple[int, ...], Any]]:
-    """Per-sample shape (without the batch axis) and dtype of every field of a batch."""
+def batch_spec(cfg: DataConfig, stage: int, num_rays: int,
+               cached: tuple[int, ...] | None = None) -> dict[str, tuple[tuple[int, ...], Any]]:
+    """Per-sample shape (without the batch axis) and dtype of every field of a batch; with
+    ``cached`` (a feature cache's per-frame shape) the cached field replaces ``image``."""
     h, w = cfg.image_size
     m = max(cfg.pad_to_multiple, 1)
-    image = ((h + -h % m, w + -w % m, 3), np.float32)
+    image = {"image": ((h + -h % m, w + -w % m, 3), np.float32)}
+    if cached is not None:
+        image = {feature_cache.FIELDS[stage]: (tuple(cached), np.float32)}
     common = {
-        "image": image,
+        **image,
         "pose": ((3,), np.float32),
         "wh": ((2,), np.float32),
         "resolution": ((), np.float32),
@@ -106,7 +111,11 @@ class BatchLoader:
         self._num_rays = int(dataset.scenes[0].depth.shape[1])
         if any(s.depth.shape[1] != self._num_rays for s in dataset.scenes):
             raise InputError("scenes have depth rows of different lengths; cannot batch them", dataset.root)
-        self._spec = batch_spec(config, stage, self._num_rays)
+        self.features = None  # the training stream reads the frozen image path from the cache
+        if self.training and config.feature_cache:
+            store = feature_cache.FeatureStore.open(config.feature_cache)
+            self.features = store.split(dataset.split, len(dataset))
+        self._spec = batch_spec(config, stage, self._num_rays, None if self.features is None else self.features.shape)
         self._batches = self._build()
         self._next = 0
         self._iter: Iterator | None = None
@@ -118,7 +127,7 @@ class BatchLoader:
     def _build(self) -> grain.MapDataset:
         cfg = self.config
         transform_cls = Stage1Transform if self.stage == 1 else Stage2Transform
-        transform = transform_cls(self.dataset, cfg, self.training)
+        transform = transform_cls(self.dataset, cfg, self.training, self.features)
         ds = grain.MapDataset.source(self.frames)
         if self.training:
             ds = ds.shuffle(seed=cfg.seed).repeat().random_map(transform, seed=cfg.seed)

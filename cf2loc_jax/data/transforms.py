@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import ClassVar
 
 import numpy as np
 from PIL import Image
@@ -22,6 +23,7 @@ from PIL import Image
 from cf2loc_jax.core import geometry
 from cf2loc_jax.floorplan import plan as floorplan
 from cf2loc_jax.data.config import DataConfig
+from cf2loc_jax.data.feature_cache import FIELDS, SplitFeatures
 from cf2loc_jax.data.layouts import FrameDataset, Scene
 from cf2loc_jax.core.errors import InputError
 
@@ -203,6 +205,8 @@ class FrameTransform:
     dataset: FrameDataset
     config: DataConfig
     training: bool
+    features: SplitFeatures | None = None  # a feature cache's split: its field replaces the photo
+    stage: ClassVar[int]
 
     def source(self, scene_index: int) -> np.ndarray:
         """The map the stage rotates with the pose."""
@@ -219,8 +223,12 @@ class FrameTransform:
         k = sample_rot90(rng, self.config) if self.training else 0
         src, pose = _rotated(self.source(s), scene.poses[f], k)
         h, w = src.shape[:2]
+        if self.features is None:
+            image = {"image": prepare_image(ds.read_image(int(index)), self.config)}
+        else:
+            image = {FIELDS[self.stage]: self.features[int(index)]}
         return {
-            "image": prepare_image(ds.read_image(int(index)), self.config),
+            **image,
             "pose": pose.astype(np.float32),
             "wh": np.array([w, h], np.float32),
             "resolution": np.float32(scene.resolution),
@@ -233,6 +241,8 @@ class FrameTransform:
 class Stage1Transform(FrameTransform):
     """Stage 1: the full floorplan at ``floorplan_size`` and the depth rays."""
 
+    stage = 1
+
     def source(self, scene_index: int) -> np.ndarray:
         return floorplan_source(self.dataset, scene_index, self.config.floorplan_representation)
 
@@ -244,6 +254,8 @@ class Stage1Transform(FrameTransform):
 
 class Stage2Transform(FrameTransform):
     """Stage 2: jittered candidate, the refiner crop around it, residual and score targets."""
+
+    stage = 2
 
     def source(self, scene_index: int) -> np.ndarray:
         return refiner_source(self.dataset, scene_index, self.config.refiner_representation)

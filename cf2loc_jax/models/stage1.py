@@ -209,16 +209,25 @@ class Stage1Model(nn.Module):
         """The image backbone's feature grid ``[B, h, w, C]`` (for tests and benchmarks)."""
         return self.image_encoder.backbone_features(image)
 
+    def image_grid(self, image: jax.Array) -> jax.Array:
+        """The frozen image path's output ``[B, rows, cols, C]`` (backbone features on the token
+        grid): what ``encode(..., image_grid=)`` takes instead of the photo (the feature cache)."""
+        chex.assert_rank(image, 4)
+        return self.image_encoder.grid_features(image)
+
     def encode_image(self, image: jax.Array) -> jax.Array:
         """Image tokens ``[B, T, d]`` alone (eval mode): what the refiner reads from stage 1."""
         chex.assert_rank(image, 4)
         return self.image_encoder(image, False)[0]
 
-    def encode(self, image: jax.Array, floorplan: jax.Array, train: bool = False) -> Encoding:
-        """``image [B, H, W, 3]`` (normalised), ``floorplan [B, h, w, C]`` -> :class:`Encoding`."""
-        chex.assert_rank([image, floorplan], 4)
-        chex.assert_equal_shape_prefix([image, floorplan], 1)
-        image_tokens, image_global = self.image_encoder(image, train)
+    def encode(self, image: jax.Array | None, floorplan: jax.Array, train: bool = False,
+               image_grid: jax.Array | None = None) -> Encoding:
+        """``image [B, H, W, 3]`` (normalised) or its cached :meth:`image_grid`, ``floorplan [B, h, w, C]``
+        -> :class:`Encoding`."""
+        source = image if image_grid is None else image_grid
+        chex.assert_rank([source, floorplan], 4)
+        chex.assert_equal_shape_prefix([source, floorplan], 1)
+        image_tokens, image_global = self.image_encoder(image, train, image_grid)
         map_tokens, map_coords = self.map_encoder(floorplan, image_tokens, train)
         return Encoding(map_tokens, map_coords, image_tokens, image_global)
 
@@ -250,10 +259,12 @@ class Stage1Model(nn.Module):
             train,
         )
 
-    def __call__(self, image, floorplan, state, t, wh, map_res, train: bool = False) -> jax.Array:
-        """eps for ``state`` (the training forward pass); with ``depth_head`` the depth40 estimate
-        is sown into the ``intermediates`` collection as ``depth``."""
-        encoding = self.encode(image, floorplan, train)
+    def __call__(self, image, floorplan, state, t, wh, map_res, train: bool = False,
+                 image_grid: jax.Array | None = None) -> jax.Array:
+        """eps for ``state`` (the training forward pass; ``image`` may be None with a cached
+        ``image_grid``); with ``depth_head`` the depth40 estimate is sown into the ``intermediates``
+        collection as ``depth``."""
+        encoding = self.encode(image, floorplan, train, image_grid)
         if self.config.depth_head:
             self.sow("intermediates", "depth", self.predict_depth(encoding.image_tokens))
         return self.denoise(state, t, self.context(encoding, wh, map_res), train)

@@ -29,7 +29,6 @@ splits the queries over the processes and merges the results.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import os
@@ -48,9 +47,11 @@ from tqdm import tqdm
 
 from cf2loc_jax.core import configlib, distributed, faults, geometry, runtime, sharding
 from cf2loc_jax.evaluation import evaluate, metrics
-from cf2loc_jax.localization import inference
 from cf2loc_jax.models import diffusion, experiment, refiner
+from cf2loc_jax.training import cache
+from cf2loc_jax.training.init import initial_variables, with_stage1
 from cf2loc_jax.weights import checkpoints
+from cf2loc_jax.data.feature_cache import FIELDS as CACHE_FIELDS
 from cf2loc_jax.data.pipeline import stage1_loader, stage2_loader
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
 from cf2loc_jax.models.refiner import DenseRefiner
@@ -58,7 +59,6 @@ from cf2loc_jax.models.stage1 import Stage1Model
 from cf2loc_jax.core.validate import output_dir
 
 
-INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 NONFINITE_ACTIONS = ("skip", "stop")
 NONFINITE_KEYS = ("nonfinite_loss", "nonfinite_grads")  # 1.0 where the step's loss / a gradient was not finite
 
@@ -129,40 +129,8 @@ def make_optimizer(config: ml_collections.ConfigDict, params: Any, steps_per_epo
 # --------------------------------------------------------------------------- model and state
 
 
-def init_variables(model: Stage1Model, config: ml_collections.ConfigDict, key: jax.Array) -> dict:
-    """Random initial ``{'params', 'batch_stats'}``, with DA-V2 backbone weights if configured."""
-    b = experiment.example_batch(config, 1)
-    state = jnp.zeros((1, 1, diffusion.STATE_DIM))
-    t = jnp.zeros((1, 1), jnp.int32)
-    args = (key, b["image"], b["floorplan"], state, t, b["wh"], b["resolution"])
-    # Initialisers run once: compile them without XLA's (slow, here useless) optimisation passes.
-    init = jax.jit(functools.partial(model.init, train=False)).lower(*args).compile(INIT_COMPILER_OPTIONS)
-    variables = init(*args)
-    variables = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}  # no intermediates
-    if config.model.dav2_checkpoint:
-        from cf2loc_jax.weights import keys as weights, torch_checkpoint
-
-        path = config.model.dav2_checkpoint
-        state_dict = torch_checkpoint.flat_state_dict(torch_checkpoint.load(path), path)
-        backbone = weights.convert_dav2(state_dict, experiment.model_config(config).vit)
-        variables["params"] = weights.with_backbone(variables["params"], backbone)
-    return variables
-
-
-def init_refiner_variables(model: DenseRefiner, config: ml_collections.ConfigDict, key: jax.Array) -> dict:
-    """Random initial ``{'params', 'batch_stats'}`` of a refiner."""
-    b = experiment.example_batch(config, 1)
-    tokens = jnp.zeros((1, 1, model.config.feature_dim))
-    args = (key, b["local_map"], b["candidate"], b["wh"], tokens)
-    init = jax.jit(functools.partial(model.init, train=False)).lower(*args).compile(INIT_COMPILER_OPTIONS)
-    variables = init(*args)
-    return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
-
-
 def create_state(model, config, key, steps_per_epoch) -> tuple[TrainState, optax.GradientTransformation]:
-    init_key, train_key = jax.random.split(key)
-    init = init_refiner_variables if isinstance(model, DenseRefiner) else init_variables
-    variables = init(model, config, init_key)
+    variables, train_key = initial_variables(model, config, key)
     tx = make_optimizer(config, variables["params"], steps_per_epoch)
     state = TrainState(jnp.int32(0), variables["params"], variables["batch_stats"], tx.init(variables["params"]), train_key)
     return state, tx
@@ -172,22 +140,31 @@ def create_state(model, config, key, steps_per_epoch) -> tuple[TrainState, optax
 
 
 def stage1_loss(model: Stage1Model, params, batch_stats, batch: dict, key: jax.Array,
-                config: ml_collections.ConfigDict, train: bool) -> tuple[jax.Array, tuple[dict, Any]]:
+                config: ml_collections.ConfigDict, train: bool,
+                draws: tuple[jax.Array, jax.Array] | None = None) -> tuple[jax.Array, tuple[dict, Any]]:
     """The official objective on one batch: 8 noised copies per image, eps-MSE with theta weight;
-    plus, with ``model.depth_head`` (ours), ``train.depth_loss_weight`` x L1 on depth40."""
+    plus, with ``model.depth_head`` (ours), ``train.depth_loss_weight`` x L1 on depth40. The
+    steps and noise are drawn from ``key`` unless ``draws = (t [B, P], noise [B, P, 4])`` gives
+    them (the official code's own, in the training-step parity test)."""
     d = config.diffusion
     noise_key, dropout_key = jax.random.split(key)
     schedule = diffusion.cosine_schedule(d.train_steps, d.cosine_s)
     x0 = geometry.pose_to_state(batch["pose"], batch["wh"])
-    x_t, t, noise = diffusion.training_targets(noise_key, x0, d.train_particles, d.train_steps, schedule)
+    if draws is None:
+        x_t, t, noise = diffusion.training_targets(noise_key, x0, d.train_particles, d.train_steps, schedule)
+    else:
+        t, noise = draws
+        x_t = diffusion.q_sample(schedule, jnp.broadcast_to(x0[:, None], noise.shape), t, noise)
     variables = {"params": params, "batch_stats": batch_stats}
-    args = (batch["image"], batch["floorplan"], x_t, t, batch["wh"], batch["resolution"])
+    # A batch from the feature cache carries the frozen image path's output instead of the photo.
+    args = (batch.get("image"), batch["floorplan"], x_t, t, batch["wh"], batch["resolution"])
+    grid = batch.get(CACHE_FIELDS[1])
     if train:
-        eps, updates = model.apply(variables, *args, train=True, rngs={"dropout": dropout_key},
+        eps, updates = model.apply(variables, *args, train=True, image_grid=grid, rngs={"dropout": dropout_key},
                                    mutable=["batch_stats", "intermediates"])
         new_stats = updates["batch_stats"]
     else:
-        eps, updates = model.apply(variables, *args, train=False, mutable=["intermediates"])
+        eps, updates = model.apply(variables, *args, train=False, image_grid=grid, mutable=["intermediates"])
         new_stats = batch_stats
     terms = diffusion.diffusion_loss_terms(eps, noise)
     loss = terms["xy_noise_loss"] + d.theta_loss_weight * terms["theta_noise_loss"]
@@ -203,7 +180,9 @@ def stage2_loss(model: DenseRefiner, stage1: Stage1Model, params, batch_stats, b
     """The official refiner objective: SmoothL1(dxy) + (1 - cos dtheta) + CE(heatmap) + BCE(score),
     weighted by ``config.loss``, on the frozen stage-1 image tokens (``frozen`` = stage-1 variables)."""
     variables = {"params": params, "batch_stats": batch_stats}
-    if model.config.own_image_branch:
+    if CACHE_FIELDS[2] in batch:  # from the feature cache: the frozen stage-1 image tokens
+        tokens = batch[CACHE_FIELDS[2]]
+    elif model.config.own_image_branch:
         tokens = model.apply(variables, batch["image"], method=DenseRefiner.encode_image)
     else:
         tokens = jax.lax.stop_gradient(stage1.apply(frozen, batch["image"], method=Stage1Model.encode_image))
@@ -327,49 +306,6 @@ class Task:
     validate: Callable[[dict, Any, Any, np.ndarray | None], dict]  # (variables, dataset, mesh, frames)
     frozen: Any = None
     meta: dict = dataclasses.field(default_factory=dict)
-
-
-def resolve_stage1_run(config: ml_collections.ConfigDict, workdir: str) -> str:
-    """The stage-1 run of a refiner config: ``stage1_run`` as given, or relative to ``workdir``
-    (where a run directory records it)."""
-    run = config.stage1_run
-    if not run:
-        raise InputError("a refiner needs its stage-1 run: --config.stage1_run=RUN_DIR")
-    for candidate in (os.path.join(workdir, run), run):
-        if os.path.isfile(os.path.join(candidate, checkpoints.CONFIG_FILE)):
-            return os.path.normpath(candidate)
-    raise InputError("stage-1 run not found (no config.json)", run)
-
-
-def with_stage1(config: ml_collections.ConfigDict, workdir: str) -> tuple[ml_collections.ConfigDict, tuple]:
-    """The refiner config completed from its frozen stage-1 run (dataset when ``dataset.root`` is
-    empty, the image pipeline always, ``stage1_run`` relative to ``workdir``) and ``(config,
-    model, variables, meta)`` of that run. Refuses a run of another dataset layout, map input
-    mode or (with ``stage1_convention``) coordinate convention."""
-    run = resolve_stage1_run(config, workdir)
-    s1_config, s1_model, s1_vars, s1_meta = inference.load_stage1(run)
-    s1 = experiment.model_config(s1_config)
-    r = experiment.model_config(config)
-    if r.map_input_mode != s1.map_input_mode:
-        raise InputError(f"the refiner reads {r.map_input_mode} maps, the stage-1 run {s1.map_input_mode}: "
-                         "use a refiner config of the same map input mode", run)
-    if config.stage1_convention and config.stage1_convention != s1.coordinate_convention:
-        raise InputError(f"the refiner expects a stage-1 run with the {config.stage1_convention} coordinate "
-                         f"convention, this one uses {s1.coordinate_convention}", run)
-    if r.feature_dim != s1.feature_dim:
-        raise InputError(f"model.feature_dim {r.feature_dim} != the stage-1 image tokens' width {s1.feature_dim}", run)
-    config = config.copy_and_resolve_references()
-    with config.unlocked():
-        if not config.dataset.root:
-            config.dataset = s1_config.dataset
-        elif config.dataset.layout != s1_config.dataset.layout:
-            raise InputError(f"dataset layout {config.dataset.layout} differs from the stage-1 run's "
-                             f"{s1_config.dataset.layout} (another pose convention)", run)
-        for f in ("image_size", "image_mean", "image_std", "pad_to_multiple"):
-            config.data[f] = s1_config.data[f]
-        config.stage1_run = os.path.relpath(os.path.abspath(run), os.path.abspath(workdir))
-    config.lock()
-    return config, (s1_config, s1_model, s1_vars, s1_meta)
 
 
 def make_task(config: ml_collections.ConfigDict, stage1: tuple | None = None) -> Task:
@@ -496,6 +432,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
     shard = sharding.process_rows(mesh, data_cfg.batch_size)
     fault = faults.from_env()
 
+    if data_cfg.feature_cache:
+        cache.check_cacheable(config)
     task = make_task(config, stage1)
     train_ds = experiment.open_split(config, config.dataset.train_split, progress and primary)
     val_ds = experiment.open_split(config, config.dataset.val_split, progress and primary)
@@ -515,6 +453,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
 
     model = task.model
     state, tx = create_state(model, config, jax.random.PRNGKey(config.seed), steps_per_epoch)
+    if data_cfg.feature_cache:  # refuse a cache of other weights, images, token grid or frames
+        variables = {"params": state.params, "batch_stats": state.batch_stats} if config.stage == 1 else None
+        cache.require(config, cache.frozen_path(config, stage1, variables), train_ds)
     lr_fn = lr_schedule(config.optim, steps_per_epoch, config.train.epochs, config.train.max_steps)
     ckpt = checkpoints.RunCheckpoints(workdir, keep_latest=config.train.keep_checkpoints)
     restored = ckpt.restore_latest({"params": state.params, "batch_stats": state.batch_stats},

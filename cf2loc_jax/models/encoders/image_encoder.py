@@ -84,10 +84,18 @@ class ImageEncoder(nn.Module):
         features = self.backbone(image)
         return jax.lax.stop_gradient(features) if self.freeze_backbone else features
 
-    def __call__(self, image: jax.Array, train: bool = False) -> tuple[jax.Array, jax.Array]:
-        b = image.shape[0]
+    def grid_features(self, image: jax.Array) -> jax.Array:
+        """The backbone's features resized to the token grid ``[B, rows, cols, C]``: what the first
+        trained layer reads, constant while the backbone is frozen (the feature cache stores it)."""
+        return interpolate.resize_bilinear(self.backbone_features(image), self.token_grid)
+
+    def __call__(self, image: jax.Array | None, train: bool = False,
+                 grid: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+        """Tokens and global descriptor of ``image``, or of its cached :meth:`grid_features` ``grid``."""
         rows, cols = self.token_grid
-        grid = interpolate.resize_bilinear(self.backbone_features(image), (rows, cols))
+        grid = self.grid_features(image) if grid is None else grid
+        b = grid.shape[0]
+        chex.assert_shape(grid, (b, rows, cols, None))
         tokens = self.proj(grid.reshape(b, rows * cols, -1))
         tokens = tokens + self.pos_mlp(jnp.asarray(token_grid_coordinates(rows, cols)))
         tokens = self.image_norm(tokens)

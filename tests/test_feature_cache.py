@@ -1,0 +1,267 @@
+"""The feature cache of the frozen image path: the store, exact equivalence of the cached training
+steps and runs (stage 1 with a frozen ViT, the refiner), and the refusals."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from cf2loc_jax.core.errors import InputError
+from cf2loc_jax.data import feature_cache
+from cf2loc_jax.data.feature_cache import FeatureStore, StoreWriter
+from cf2loc_jax.data.pipeline import stage1_loader, stage2_loader
+from cf2loc_jax.models import experiment
+from cf2loc_jax.training import cache, train
+from cf2loc_jax.training import init as train_init
+from cf2loc_jax.weights import checkpoints
+from conftest import softmax_invariant, tiny_config, tiny_refiner_config
+
+FP = {"kind": "test", "weights_sha256": "abc"}
+
+
+def frozen_config(root, **overrides):
+    """The tiny stage-1 config with the official frozen ViT (one narrow block)."""
+    return tiny_config(root, **{"model.image_backbone": "dinov2_vits14", "model.freeze_image_backbone": True,
+                                "model.vit.depth": 1, "model.vit.embed_dim": 24, "model.vit.num_heads": 2,
+                                **overrides})
+
+
+def _store(tmp_path, n=10, shard=4, dtype="float32", shape=(2, 3)):
+    feats = np.random.default_rng(0).normal(size=(n, *shape)).astype(np.float32)
+    w = StoreWriter(str(tmp_path / "c"), FP, shape, dtype, shard)
+    for s in w.begin("train", n, "frames"):
+        w.write_shard("train", s, feats[s * shard:(s + 1) * shard])
+    return str(tmp_path / "c"), feats
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_store_reads_back_every_frame(tmp_path, dtype):
+    root, feats = _store(tmp_path, dtype=dtype)
+    store = FeatureStore.open(root)
+    store.require(dict(FP))
+    split = store.split("train", 10, "frames")
+    got = np.stack([split[i] for i in range(10)])
+    if dtype == "float32":
+        np.testing.assert_array_equal(got, feats)
+    else:  # bf16 keeps 8 bits of mantissa
+        np.testing.assert_allclose(got, feats, rtol=2 ** -8, atol=0)
+        assert not np.array_equal(got, feats)
+    assert len(store.manifest["splits"]["train"]["shards"]) == 3
+    assert store.verify() == []
+    with pytest.raises(InputError, match="frame 10 is not in"):
+        split[10]
+
+
+def test_store_refuses_what_it_was_not_built_for(tmp_path):
+    root, _ = _store(tmp_path)
+    store = FeatureStore.open(root)
+    with pytest.raises(InputError, match="weights_sha256: cache 'abc', now 'xyz'"):
+        store.require({**FP, "weights_sha256": "xyz"})
+    with pytest.raises(InputError, match="has 10 frames, the dataset 11"):
+        store.split("train", 11)
+    with pytest.raises(InputError, match="built from other frames"):
+        store.split("train", 10, "other")
+    with pytest.raises(InputError, match="no val split"):
+        store.split("val")
+    with pytest.raises(InputError, match="holds a feature cache of something else"):
+        StoreWriter(root, {**FP, "kind": "x"}, (2, 3), "float32", 4)
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "f.txt").write_text("x")
+    with pytest.raises(InputError, match="non-empty folder that is not a feature cache"):
+        StoreWriter(str(tmp_path / "other"), FP, (2, 3), "float32", 4)
+    with pytest.raises(InputError, match="no cache.json"):
+        FeatureStore.open(str(tmp_path / "other"))
+
+
+def test_truncated_shard_and_missing_fingerprint_are_errors(tmp_path):
+    root, _ = _store(tmp_path)
+    shard = os.path.join(root, "train", feature_cache.shard_name(1))
+    with open(shard, "rb+") as f:
+        f.truncate(os.path.getsize(shard) - 10)
+    with pytest.raises(InputError, match="truncated or changed cache shard"):
+        FeatureStore.open(root)
+    manifest = os.path.join(root, feature_cache.MANIFEST)
+    m = json.load(open(manifest))
+    m["fingerprint"] = {}
+    json.dump(m, open(manifest, "w"))
+    with pytest.raises(InputError, match="no fingerprint"):
+        FeatureStore.open(root)
+
+
+def test_a_full_disk_keeps_the_finished_shards_and_the_build_resumes(tmp_path, monkeypatch):
+    from array_record.python import array_record_module
+
+    feats = np.arange(10 * 6, dtype=np.float32).reshape(10, 2, 3)
+    w = StoreWriter(str(tmp_path / "c"), FP, (2, 3), "float32", 4)
+    assert w.begin("train", 10, "frames") == [0, 1, 2]
+    w.write_shard("train", 0, feats[:4])
+    real = array_record_module.ArrayRecordWriter
+
+    class Full:
+        def __init__(self, *a):
+            self._w = real(*a)
+
+        def write(self, _):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(array_record_module, "ArrayRecordWriter", Full)
+    with pytest.raises(InputError, match="No space left on device.*rerun the build to resume"):
+        w.write_shard("train", 1, feats[4:8])
+    monkeypatch.setattr(array_record_module, "ArrayRecordWriter", real)
+    assert sorted(os.listdir(tmp_path / "c" / "train")) == [feature_cache.shard_name(0)]  # no half shard
+    with pytest.raises(InputError, match="incomplete"):
+        FeatureStore.open(str(tmp_path / "c"))
+    w2 = StoreWriter(str(tmp_path / "c"), FP, (2, 3), "float32", 4)
+    todo = w2.begin("train", 10, "frames")
+    assert todo == [1, 2]
+    for s in todo:
+        w2.write_shard("train", s, feats[s * 4:(s + 1) * 4])
+    split = FeatureStore.open(str(tmp_path / "c")).split("train", 10)
+    np.testing.assert_array_equal(np.stack([split[i] for i in range(10)]), feats)
+
+
+def _grads(loss_fn, state, batch, frozen=None):
+    key = jax.random.PRNGKey(7)
+    (loss, (_, stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"], state["batch_stats"],
+                                                                          batch, key, frozen)
+    return loss, grads, stats
+
+
+def _assert_trees_close(a, b, rtol=1e-5, atol=1e-6):
+    checked = 0
+    for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(a)[0], jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol,
+                                   err_msg=jax.tree_util.keystr(path))
+        checked += 1
+    assert checked > 10
+
+
+def _assert_runs_agree(cached, plain, initial, rel: float = 0.01):
+    """Per parameter tensor: ``|(cached - initial) - (plain - initial)| <= rel |plain - initial|``
+    without the softmax-invariant elements (conftest). A wrong feature differs by about the whole
+    update; elementwise, a gradient that is itself near its rounding is magnified by AdamW."""
+    checked = 0
+    for (path, c), p, i in zip(jax.tree_util.tree_flatten_with_path(cached)[0], jax.tree.leaves(plain),
+                               jax.tree.leaves(initial)):
+        name = jax.tree_util.keystr(path)
+        c, p, i = (np.asarray(v, np.float64).reshape(-1) for v in (c, p, i))
+        keep = ~softmax_invariant(name, c.size)
+        if not keep.any():
+            continue
+        moved = np.linalg.norm((p - i)[keep])
+        if moved == 0:  # frozen (the backbone): must stay exactly
+            np.testing.assert_array_equal(c, p, err_msg=name)
+            continue
+        assert np.linalg.norm((c - p)[keep]) <= rel * moved, name
+        checked += 1
+    assert checked > 10
+
+
+def test_cached_stage1_step_equals_the_uncached_one(tiny_dataset):
+    c = frozen_config(tiny_dataset)
+    model = experiment.build_model(c)
+    variables, _ = train_init.initial_variables(model, c, jax.random.PRNGKey(c.seed))
+    ds = experiment.open_split(c, "train", progress=False)
+    with stage1_loader(ds, experiment.data_config(c), training=True) as loader:
+        batch = next(loader)
+    path = cache.frozen_path(c, variables=variables)
+    grid = np.asarray(path.fn(batch["image"]))
+    assert grid.shape == (4, *path.shape) == (4, 2, 6, 24)
+    cached = {k: v for k, v in batch.items() if k != "image"} | {feature_cache.FIELDS[1]: grid}
+    loss_fn = train.stage1_loss_fn(model, c)
+    loss, grads, stats = _grads(loss_fn, variables, batch)
+    loss_c, grads_c, stats_c = _grads(loss_fn, variables, cached)
+    np.testing.assert_allclose(float(loss_c), float(loss), rtol=1e-6)
+    trained = {k: v for k, v in grads["image_encoder"].items() if k != "backbone"}
+    assert float(np.abs(np.asarray(jax.tree.leaves(trained)[0])).max()) > 0  # the check has teeth
+    _assert_trees_close({**grads_c, "image_encoder": {k: v for k, v in grads_c["image_encoder"].items()
+                                                      if k != "backbone"}},
+                        {**grads, "image_encoder": trained})
+    _assert_trees_close(stats_c, stats)
+
+
+def test_cached_refiner_step_equals_the_uncached_one(trained_run):
+    c, stage1 = train_init.with_stage1(tiny_refiner_config(trained_run[0]), str(trained_run[0]))
+    task = train.make_task(c, stage1)
+    variables, _ = train_init.initial_variables(task.model, c, jax.random.PRNGKey(c.seed))
+    ds = experiment.open_split(c, "train", progress=False)
+    with stage2_loader(ds, experiment.data_config(c), training=True) as loader:
+        batch = next(loader)
+    path = cache.frozen_path(c, stage1)
+    cached = {k: v for k, v in batch.items() if k != "image"} | {feature_cache.FIELDS[2]: np.asarray(path.fn(batch["image"]))}
+    loss, grads, stats = _grads(task.loss_fn, variables, batch, task.frozen)
+    loss_c, grads_c, stats_c = _grads(task.loss_fn, variables, cached, task.frozen)
+    np.testing.assert_allclose(float(loss_c), float(loss), rtol=1e-6)
+    _assert_trees_close(grads_c, grads)
+    _assert_trees_close(stats_c, stats)
+
+
+def _config_file(tmp_path, call: str) -> str:
+    """A config file whose ``get_config()`` returns ``call`` of this module's (or conftest's) helpers."""
+    path = tmp_path / "config.py"
+    path.write_text(f"import sys\nsys.path.insert(0, {os.path.dirname(__file__)!r})\n"
+                    "from test_feature_cache import frozen_config, tiny_refiner_config\n\n\n"
+                    f"def get_config():\n    return {call}\n")
+    return str(path)
+
+
+def _final_params(run):
+    _, variables, _ = checkpoints.RunCheckpoints(str(run)).restore_model("latest")
+    return variables["params"]
+
+
+def test_a_cached_run_ends_where_the_uncached_one_does(tiny_dataset, tmp_path, capsys):
+    steps = {"train.max_steps": 3, "train.eval_every_steps": 3, "train.checkpoint_every_steps": 3}
+    plain = train.train_and_evaluate(frozen_config(tiny_dataset, **steps), str(tmp_path / "plain"), progress=False)
+    capsys.readouterr()
+    cache.main(["build", "--config", _config_file(tmp_path, f"frozen_config({str(tiny_dataset)!r})"),
+                "--out", str(tmp_path / "cache"), "--no-progress", "--batch-size", "3", "--shard-size", "5"])
+    report = json.loads(capsys.readouterr().out)
+    ds = experiment.open_split(frozen_config(tiny_dataset), "train", progress=False)
+    assert report["written"] == {"train": len(ds)} and report["bytes_per_photo"] > 2 * 6 * 24 * 4
+    c = frozen_config(tiny_dataset, **steps, **{"data.feature_cache": str(tmp_path / "cache")})
+    cached = train.train_and_evaluate(c, str(tmp_path / "cached"), progress=False)
+    assert cached["step"] == plain["step"] == 3
+    c0 = frozen_config(tiny_dataset)
+    initial, _ = train_init.initial_variables(experiment.build_model(c0), c0, jax.random.PRNGKey(c0.seed))
+    _assert_runs_agree(_final_params(tmp_path / "cached"), _final_params(tmp_path / "plain"), initial["params"])
+    # Another seed draws other backbone weights: the cache is refused before the first step.
+    other = frozen_config(tiny_dataset, **steps, **{"data.feature_cache": str(tmp_path / "cache"), "seed": 5})
+    with pytest.raises(InputError, match="built for something else .*weights_sha256"):
+        train.train_and_evaluate(other, str(tmp_path / "other"), progress=False)
+    assert not (tmp_path / "other" / "checkpoints").exists()
+
+
+def test_a_config_that_trains_the_photo_path_is_refused(tiny_dataset, tmp_path):
+    c = tiny_config(tiny_dataset, **{"data.feature_cache": str(tmp_path / "x"), "train.max_steps": 1})
+    with pytest.raises(InputError, match="freeze_image_backbone is False"):
+        train.train_and_evaluate(c, str(tmp_path / "run"), progress=False)
+
+
+def test_refiner_cache_cli_build_check_and_train(trained_run, trained_refiner, tmp_path, capsys):
+    out = str(tmp_path / "cache")
+    capsys.readouterr()
+    cache.main(["build", "--config", _config_file(tmp_path, f"tiny_refiner_config({str(trained_run[0])!r})"),
+                "--out", out, "--no-progress", "--split", "train,val"])
+    report = json.loads(capsys.readouterr().out)
+    assert set(report["written"]) == {"train", "val"}
+    cache.main(["check", out])
+    assert json.loads(capsys.readouterr().out)["ok"]
+    c = tiny_refiner_config(trained_run[0], **{"train.max_steps": 4, "train.eval_every_steps": 2,
+                                                "data.feature_cache": out})
+    train.train_and_evaluate(c, str(tmp_path / "cached"), progress=False)
+    c, _ = train_init.with_stage1(c, str(tmp_path / "cached"))
+    initial, _ = train_init.initial_variables(experiment.build_model(c), c, jax.random.PRNGKey(c.seed))
+    _assert_runs_agree(_final_params(tmp_path / "cached"), _final_params(trained_refiner[0]), initial["params"])
+    shard = os.path.join(out, "val", feature_cache.shard_name(0))
+    with open(shard, "rb+") as f:
+        f.seek(100)
+        f.write(b"\x00" * 8 if f.read(8) != b"\x00" * 8 else b"\x01" * 8)
+    with pytest.raises(SystemExit) as e:
+        cache.main(["check", out])
+    assert e.value.code == 2 and "sha256 differs" in capsys.readouterr().err
