@@ -33,6 +33,7 @@ from typing import Callable
 import numpy as np
 
 ENV = "CF2LOC_OFFICIAL"
+OFFICIAL_PACKAGES = ("DisCo_model", "pytorch_lightning", "torchvision")  # the checkout's and the shims'
 FIXTURE_SCRIPT = Path(__file__).resolve().parents[2] / "tools" / "make_parity_fixtures"
 OFFICIAL_CONFIG = "PoseQueryDiffusion_S3D.yaml"
 SEED = 20240607
@@ -85,6 +86,10 @@ class Official:
         fixtures.write_shims(shims)
         sys.path[:0] = [str(shims), str(source)]
         self._stack.callback(lambda: [sys.path.remove(p) for p in (str(shims), str(source)) if p in sys.path])
+        # The official modules live in this temporary copy: forget them on exit, so that a later
+        # Official (another copy) imports its own.
+        self._stack.callback(lambda: [sys.modules.pop(k) for k in list(sys.modules)
+                                      if k.split(".")[0] in OFFICIAL_PACKAGES])
 
         from DisCo_model.depth_anything_v2.dinov2 import DINOv2
         from DisCo_model.pose_query_diffusion import PoseQueryDiffusionLocalizer

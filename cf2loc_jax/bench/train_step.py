@@ -22,6 +22,11 @@ cf2loc_jax.bench.train_step [--quick]`` prints the same JSON.
   bytes per photo and random reads per second from an fp32 and a bf16 store, against the cached
   step's samples/s, the Structured3D train split's size projected from the measured bytes, and
   ``bf16_effect``: the loss and gradient of one step from bf16-rounded features against fp32.
+- ``refiner`` (full size only): the refiner's update step (``configs/s3d_refiner.py``, batch 16, on a
+  random stage 1), ours uncached (the frozen stage-1 image branch encodes the photos) and from the
+  feature cache (its image tokens), against the official ``PoseLocalRefinerLightning`` step (its
+  frozen image-branch copy encodes the photos; ``training_step`` + ``backward`` + ``clip_grad_norm_``
+  + ``AdamW.step``), interleaved in the same rounds.
 - ``costs``: XLA's view of the compiled programs (``memory_analysis``: temporaries = the
   activations kept for the backward pass and other scratch; ``cost_analysis``: FLOPs) of our
   step with the backbone frozen (the default), the same step with
@@ -68,6 +73,8 @@ QUICK_OVERRIDES = (  # a 2-layer ViT of width 32 on 28x42 photos: compiles in se
     "--config.model.feature_dim=32", "--config.model.num_heads=2", "--config.model.map_feature_dim=16",
     "--config.model.image_token_grid=[2, 3]",
 )
+REFINER_CONFIG_FILE = "s3d_refiner.py"
+REFINER_BATCH = 16  # the official refiner's batch size
 CACHE_FRAMES = 64  # frames of the benchmark's feature store
 S3D_TRAIN_FRAMES = 76_860  # projected: the official test's 6,405 frames / 250 scenes x 3,000 train scenes
 MAX_BACKWARD_FACTOR = 3.0  # a backward pass costs about 2x its forward in FLOPs (+ the optimizer)
@@ -79,6 +86,10 @@ HEADLINE = (
     ("training step, ours from the feature cache", "results/step/ours_cached/median_ms", "ms", ""),
     ("official / ours cached, training step", "results/step/official_vs_cached", "x", "target >= 10"),
     ("uncached / cached, training step", "results/step/cached_vs_uncached", "x", ""),
+    ("refiner step, ours (s3d_refiner.py, batch 16)", "results/refiner/ours/median_ms", "ms", ""),
+    ("refiner step, ours from the feature cache", "results/refiner/ours_cached/median_ms", "ms", ""),
+    ("refiner step, official Lightning", "results/refiner/official/median_ms", "ms", ""),
+    ("official / ours cached, refiner step", "results/refiner/official_vs_cached", "x", "target >= 10"),
     ("cache build (frozen ViT forward)", "results/cache/build_photos_per_s", "photos/s", ""),
     ("cache per photo, fp32 / bf16", "results/cache/float32/bytes_per_photo", "B", ""),
     ("cache reads / cached step, bf16", "results/cache/bfloat16/reads_vs_cached_step", "x", "must be > 1"),
@@ -285,6 +296,97 @@ def cache_rows(config, host: dict, batch: int, rounds: int) -> tuple[dict, dict]
     return cached, rows
 
 
+def refiner_steps(batch: int) -> dict[str, Any]:
+    """Our refiner update step (``configs/REFINER_CONFIG_FILE`` on a random stage 1 of
+    ``configs/CONFIG_FILE``, state donated) uncached and from the feature cache (the frozen stage-1
+    image tokens), each a callable that runs one step and blocks; and the benchmark batch."""
+    import jax
+    import jax.numpy as jnp
+
+    from cf2loc_jax.core import configlib, sharding
+    from cf2loc_jax.data.feature_cache import FIELDS
+    from cf2loc_jax.models import experiment
+    from cf2loc_jax.training import cache, train
+    from cf2loc_jax.training.init import initial_variables
+
+    s1_config = load_config(1)
+    s1_model = experiment.build_model(s1_config)
+    s1_vars, _ = initial_variables(s1_model, s1_config, jax.random.PRNGKey(0))
+    stage1 = (s1_config, s1_model, s1_vars, {"step": 0})
+    config = configlib.load(ROOT / "configs" / REFINER_CONFIG_FILE, [f"--config.data.batch_size={batch}"])
+    task = train.make_task(config, stage1)
+    state, tx = train.create_state(task.model, config, jax.random.PRNGKey(0), STEPS_PER_EPOCH)
+    lr_fn = train.lr_schedule(config.optim, STEPS_PER_EPOCH, config.train.epochs, config.train.max_steps)
+    mesh = sharding.make_mesh(1)
+    host = experiment.example_batch(config, batch)
+    host["wh"][:], host["resolution"][:], host["pose"][:], host["candidate"][:] = MAP_PX, RESOLUTION, POSE_PX, POSE_PX
+    tokens = np.asarray(cache.frozen_path(config, stage1).fn(jnp.asarray(host["image"])))
+    cached = {k: v for k, v in host.items() if k != "image"} | {FIELDS[2]: tokens}
+    fns = {}
+    for name, b in (("ours", host), ("ours_cached", cached)):
+        held = {"state": sharding.put_replicated(jax.tree.map(jnp.copy, state), mesh)}
+        step = train.jit_update(task.loss_fn, tx, lr_fn, mesh, held["state"], task.frozen)
+        device_batch = sharding.put_batch(b, mesh)
+
+        def one(step=step, held=held, device_batch=device_batch):
+            held["state"], logs = step(held["state"], device_batch)
+            return jax.block_until_ready(logs)
+
+        fns[name] = one
+    return {"fns": fns, "host": host}
+
+
+def official_refiner_step(official, host: dict) -> Callable[[], Any]:
+    """The official refiner training step (``PoseLocalRefinerLightning.training_step`` + ``backward``
+    + ``clip_grad_norm_`` + ``AdamW.step``, its frozen image-branch copy encoding the photos) on ``host``."""
+    t, m = official.torch, official.refiner
+    m.train()
+    m.log = lambda *a, **k: None  # no Lightning trainer here
+    optimizer = m.configure_optimizers()["optimizer"]
+    clip = float(official.refiner_config["gradient_clip_val"])
+    nchw = lambda x: t.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))  # noqa: E731
+    vec = lambda x: t.from_numpy(np.asarray(x, np.float32))  # noqa: E731
+    x = {"obs_img": nchw(host["image"]), "local_map": nchw(host["local_map"]), "candidate_pose": vec(host["candidate"]),
+         "pose": vec(host["pose"]), "wh": vec(host["wh"]), "target_delta_xy_m": vec(host["target_dxy_m"]),
+         "target_delta_theta": vec(host["target_dtheta"]), "score_target": vec(host["score_target"])}
+    trained = [p for p in m.parameters() if p.requires_grad]
+
+    def step():
+        optimizer.zero_grad(set_to_none=True)
+        loss = m.training_step(x, 0)
+        loss.backward()
+        t.nn.utils.clip_grad_norm_(trained, clip)
+        optimizer.step()
+        return loss
+
+    return step
+
+
+def refiner_rows(batch: int, rounds: int, why_not: str | None, threads: int) -> dict:
+    """The refiner's step, ours uncached and cached, and the official's, interleaved (``refiner``)."""
+    from cf2loc_jax.bench import official_stage2
+
+    ours = refiner_steps(batch)
+    fns = dict(ours["fns"])
+    with contextlib.ExitStack() as stack:
+        if why_not is None:
+            official = stack.enter_context(official_stage2.OfficialTwoStage(threads=threads))
+            fns["official"] = official_refiner_step(official, ours["host"])
+        with bench.OthersCPU() as others:
+            times = bench1.interleaved(fns, rounds, "refiner step")
+    out: dict[str, Any] = {k: bench1._summary(v) for k, v in times.items()}
+    out["cached_vs_uncached"] = round(bench1._paired_ratio(times["ours"], times["ours_cached"]), 3)
+    out["samples_per_s"] = {k: round(batch / (out[k]["median_ms"] / 1e3), 2) for k in times}
+    if why_not is None:
+        out["official_vs_ours"] = round(bench1._paired_ratio(times["official"], times["ours"]), 3)
+        out["official_vs_cached"] = round(bench1._paired_ratio(times["official"], times["ours_cached"]), 3)
+    else:
+        out["official"] = f"not measured: {why_not}"
+    out["others_cpu_share"] = others.share
+    out["config"], out["batch"] = REFINER_CONFIG_FILE, batch
+    return out
+
+
 def official_step(official, host: dict) -> Callable[[], Any]:
     """The official training step on ``host`` (module docstring): a callable running one."""
     t, m = official.torch, official.model
@@ -347,6 +449,8 @@ def worker(quick: bool) -> dict:
                                                           / step["samples_per_s"]["ours_cached"], 1)
     results["step"] = step
     results["cache"] = cache_info
+    if not quick:  # the refiner at the official size (its tiny variant would time nothing of interest)
+        results["refiner"] = refiner_rows(REFINER_BATCH, rounds, why_not, len(cpus))
     results["costs"] = costs
     results["settings"] = {"cpus": cpus, "threads": len(cpus), "xla_flags": os.environ.get("XLA_FLAGS", ""),
                            "allocator": "glibc, mmap/trim thresholds 1 GiB" if tuned else "glibc default",
