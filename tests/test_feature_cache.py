@@ -125,6 +125,21 @@ def test_a_full_disk_keeps_the_finished_shards_and_the_build_resumes(tmp_path, m
     np.testing.assert_array_equal(np.stack([split[i] for i in range(10)]), feats)
 
 
+def test_a_rerun_rewrites_a_lost_shard_and_shapes_are_checked(tmp_path):
+    root, feats = _store(tmp_path)
+    os.remove(os.path.join(root, "train", feature_cache.shard_name(1)))
+    with pytest.raises(InputError, match="missing cache shard"):
+        FeatureStore.open(root)
+    w = StoreWriter(root, FP, (2, 3), "float32", 4)
+    assert w.begin("train", 10, "frames") == [1, 2]  # shard 1 is gone: it and those after it are redone
+    with pytest.raises(ValueError, match=r"needs features of shape \(4, 2, 3\)"):
+        w.write_shard("train", 1, feats[4:7])
+    for s in (1, 2):
+        w.write_shard("train", s, feats[s * 4:(s + 1) * 4])
+    split = FeatureStore.open(root).split("train", 10)
+    np.testing.assert_array_equal(np.stack([split[i] for i in range(10)]), feats)
+
+
 def _grads(loss_fn, state, batch, frozen=None):
     key = jax.random.PRNGKey(7)
     (loss, (_, stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"], state["batch_stats"],
@@ -133,6 +148,7 @@ def _grads(loss_fn, state, batch, frozen=None):
 
 
 def _assert_trees_close(a, b, rtol=1e-5, atol=1e-6):
+    assert jax.tree.structure(a) == jax.tree.structure(b)
     checked = 0
     for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(a)[0], jax.tree.leaves(b)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol,
@@ -145,6 +161,7 @@ def _assert_runs_agree(cached, plain, initial, rel: float = 0.01):
     """Per parameter tensor: ``|(cached - initial) - (plain - initial)| <= rel |plain - initial|``
     without the softmax-invariant elements (conftest). A wrong feature differs by about the whole
     update; elementwise, a gradient that is itself near its rounding is magnified by AdamW."""
+    assert jax.tree.structure(cached) == jax.tree.structure(plain) == jax.tree.structure(initial)
     checked = 0
     for (path, c), p, i in zip(jax.tree_util.tree_flatten_with_path(cached)[0], jax.tree.leaves(plain),
                                jax.tree.leaves(initial)):
@@ -234,7 +251,7 @@ def test_a_cached_run_ends_where_the_uncached_one_does(tiny_dataset, tmp_path, c
     other = frozen_config(tiny_dataset, **steps, **{"data.feature_cache": str(tmp_path / "cache"), "seed": 5})
     with pytest.raises(InputError, match="built for something else .*weights_sha256"):
         train.train_and_evaluate(other, str(tmp_path / "other"), progress=False)
-    assert not (tmp_path / "other" / "checkpoints").exists()
+    assert not list((tmp_path / "other").glob("checkpoints/*/[0-9]*"))  # no step was saved
 
 
 def test_a_config_that_trains_the_photo_path_is_refused(tiny_dataset, tmp_path):

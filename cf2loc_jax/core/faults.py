@@ -78,10 +78,12 @@ class FaultPlan:
         return contextlib.nullcontext() if fault is None else _killing(fault)
 
     def poison(self, batch: dict, step: int) -> dict:
-        """``batch`` with NaN images when a ``nan@step`` fault is set (``step`` = the step it makes)."""
+        """``batch`` with NaN images (or the cached features that replace them) when a ``nan@step``
+        fault is set (``step`` = the step it makes)."""
         if not self.faults or self._find("nan", step) is None:
             return batch
-        return {**batch, "image": np.full_like(batch["image"], np.nan)}
+        field = next(k for k in ("image", "image_grid", "image_tokens") if k in batch)
+        return {**batch, field: np.full_like(batch[field], np.nan)}
 
 
 @contextlib.contextmanager

@@ -79,6 +79,17 @@ def read_manifest(root: str) -> dict:
     return m
 
 
+def frames_sha256(ds) -> str:
+    """A :class:`~cf2loc_jax.data.layouts.FrameDataset` split's frames in order: their paths
+    relative to the dataset root and their file sizes (a re-rendered set of the same names and
+    sizes is not told apart)."""
+    h = hashlib.sha256()
+    for scene in ds.scenes:
+        for p in scene.image_paths:
+            h.update(f"{os.path.relpath(p, ds.root)}:{os.path.getsize(p)}\n".encode())
+    return h.hexdigest()
+
+
 def fingerprint_differences(saved: dict, expected: dict) -> list[str]:
     """``"field: cache X, now Y"`` for every fingerprint field that differs."""
     keys = sorted(set(saved) | set(expected))
@@ -242,8 +253,15 @@ class StoreWriter:
             self._save()
         os.makedirs(os.path.join(self.root, split), exist_ok=True)
         total = -(-num_frames // self.shard_size)
-        done = len(entry["shards"])
-        return list(range(done, total))
+        # Keep the written shards up to the first one that is gone or not the size it was written.
+        for k, sh in enumerate(entry["shards"]):
+            path = os.path.join(self.root, split, sh["file"])
+            if not os.path.isfile(path) or os.path.getsize(path) != sh["bytes"]:
+                del entry["shards"][k:]
+                break
+        entry["complete"] = len(entry["shards"]) == total
+        self._save()
+        return list(range(len(entry["shards"]), total))
 
     def write_shard(self, split: str, index: int, features: np.ndarray) -> None:
         """Write shard ``index`` of ``split`` (``features [n, *shape]``, float32) and record it."""
@@ -252,6 +270,9 @@ class StoreWriter:
         entry = self.manifest["splits"][split]
         if index != len(entry["shards"]):
             raise ValueError(f"shards are written in order: expected {len(entry['shards'])}, got {index}")
+        want = (min(self.shard_size, entry["num_frames"] - index * self.shard_size), *self.manifest["shape"])
+        if tuple(np.shape(features)) != want:
+            raise ValueError(f"shard {index} of {split} needs features of shape {want}, got {np.shape(features)}")
         path = os.path.join(self.root, split, shard_name(index))
         tmp = path + ".tmp"
         data = np.ascontiguousarray(np.asarray(features, np.float32).astype(DTYPES[self.manifest["dtype"]]))
@@ -272,4 +293,8 @@ class StoreWriter:
         entry["shards"].append({"file": shard_name(index), "bytes": os.path.getsize(path), "sha256": sha256_file(path),
                                 "frames": [index * self.shard_size, index * self.shard_size + len(data)]})
         entry["complete"] = len(entry["shards"]) == -(-entry["num_frames"] // self.shard_size)
-        self._save()
+        try:
+            self._save()
+        except OSError as e:  # the shard is harmless: the next build rewrites it
+            raise InputError(f"could not update the cache manifest ({e.strerror or e}); free space and rerun the "
+                             "build to resume", os.path.join(self.root, MANIFEST)) from None

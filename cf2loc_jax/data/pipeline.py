@@ -114,7 +114,7 @@ class BatchLoader:
         self.features = None  # the training stream reads the frozen image path from the cache
         if self.training and config.feature_cache:
             store = feature_cache.FeatureStore.open(config.feature_cache)
-            self.features = store.split(dataset.split, len(dataset))
+            self.features = store.split(dataset.split, len(dataset), feature_cache.frames_sha256(dataset))
         self._spec = batch_spec(config, stage, self._num_rays, None if self.features is None else self.features.shape)
         self._batches = self._build()
         self._next = 0

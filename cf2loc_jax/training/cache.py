@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import sys
 import time
 from typing import Any, Callable
@@ -31,7 +30,7 @@ from tqdm import tqdm
 
 from cf2loc_jax.core import configlib, runtime, validate
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
-from cf2loc_jax.data.feature_cache import DTYPES, FeatureStore, StoreWriter
+from cf2loc_jax.data.feature_cache import DTYPES, FeatureStore, StoreWriter, frames_sha256
 from cf2loc_jax.data.layouts import FrameDataset
 from cf2loc_jax.data.transforms import prepare_image
 from cf2loc_jax.models import experiment
@@ -61,15 +60,6 @@ def tree_sha256(tree: Any) -> str:
     return h.hexdigest()
 
 
-def frames_sha256(ds: FrameDataset) -> str:
-    """The split's frames in order: paths relative to the dataset root and file sizes."""
-    h = hashlib.sha256()
-    for scene in ds.scenes:
-        for p in scene.image_paths:
-            h.update(f"{os.path.relpath(p, ds.root)}:{os.path.getsize(p)}\n".encode())
-    return h.hexdigest()
-
-
 @dataclasses.dataclass
 class FrozenPath:
     """The frozen image path of a config: a jitted ``fn(images [B, H, W, 3]) -> [B, *shape]``,
@@ -86,13 +76,17 @@ def _stage1_weights(config: ml_collections.ConfigDict):
     return model, variables
 
 
-def fingerprint(config: ml_collections.ConfigDict, model: Stage1Model, frozen_params: Any) -> dict:
-    """What the cached features depend on (without the split's frames)."""
+def fingerprint(config: ml_collections.ConfigDict, model: Stage1Model, frozen_params: Any,
+                precision: str) -> dict:
+    """What the cached features depend on (without the split's frames): the frozen weights, the
+    architecture of the frozen path (``model``'s, the stage-1 model for a refiner), the image pipeline."""
     c = model.config
+    vit = {k: v for k, v in dataclasses.asdict(c.vit).items() if k != "matmul_dtype"}  # precision says that
     return {"kind": "stage1 image grid" if config.stage == 1 else "stage-1 image tokens",
-            "image_backbone": c.image_backbone, "token_grid": list(c.image_token_grid),
-            "feature_dim": None if config.stage == 1 else c.feature_dim,
-            "precision": config.get("precision", "fp32"),
+            "image_backbone": c.image_backbone, "token_grid": list(c.image_token_grid), "vit": vit,
+            "image_branch": None if config.stage == 1 else {"feature_dim": c.feature_dim, "num_heads": c.num_heads,
+                                                             "image_layers": c.image_layers},
+            "precision": precision,
             "weights_sha256": tree_sha256(frozen_params),
             **{f: list(v) if isinstance(v, tuple) else v
                for f, v in dataclasses.asdict(experiment.data_config(config)).items() if f in IMAGE_FIELDS}}
@@ -121,7 +115,8 @@ def frozen_path(config: ml_collections.ConfigDict, stage1: tuple | None = None,
     if width is None:
         width = jax.eval_shape(fn, jax.ShapeDtypeStruct((1, h, w, 3), jnp.float32)).shape[-1]
     shape = (rows, cols, width) if config.stage == 1 else (rows * cols, width)
-    return FrozenPath(fn, shape, fingerprint(config, model, params))
+    precision = (config if config.stage == 1 else stage1[0]).get("precision", "fp32")
+    return FrozenPath(fn, shape, fingerprint(config, model, params, precision))
 
 
 def require(config: ml_collections.ConfigDict, path: FrozenPath, ds: FrameDataset) -> FeatureStore:

@@ -453,9 +453,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
 
     model = task.model
     state, tx = create_state(model, config, jax.random.PRNGKey(config.seed), steps_per_epoch)
-    if data_cfg.feature_cache:  # refuse a cache of other weights, images, token grid or frames
-        variables = {"params": state.params, "batch_stats": state.batch_stats} if config.stage == 1 else None
-        cache.require(config, cache.frozen_path(config, stage1, variables), train_ds)
     lr_fn = lr_schedule(config.optim, steps_per_epoch, config.train.epochs, config.train.max_steps)
     ckpt = checkpoints.RunCheckpoints(workdir, keep_latest=config.train.keep_checkpoints)
     restored = ckpt.restore_latest({"params": state.params, "batch_stats": state.batch_stats},
@@ -471,6 +468,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
         loader.set_state(data_state)
         monitor.skipped = int(meta.get("nonfinite_skipped", 0))
         monitor.last_saved = step
+    if data_cfg.feature_cache:  # refuse a cache of other weights (those the run holds now), images, grid or frames
+        variables = {"params": state.params, "batch_stats": state.batch_stats} if config.stage == 1 else None
+        cache.require(config, cache.frozen_path(config, stage1, variables), train_ds)
     writer.rewind(int(state.step))  # a crash after the last checkpoint: its records are recomputed
     state = sharding.put_replicated(state, mesh)
     step_fn = jit_update(task.loss_fn, tx, lr_fn, mesh, state, task.frozen, frame_ids=config.train.log_frame_ids)
