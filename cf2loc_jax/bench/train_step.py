@@ -135,25 +135,37 @@ def _state(config):
     return model, state, tx, lr_fn
 
 
-def our_step(config, host: dict) -> tuple[Callable[[], Any], float]:
-    """Our jitted update step (:func:`cf2loc_jax.training.train.jit_train_step`, state donated) on the
-    fixed batch ``host``: a callable that runs one step (keeping the new state) and blocks, and
-    the seconds of compile + first step."""
+def donated_step(loss_fn, tx, lr_fn, state, host: dict, frozen: Any = None) -> Callable[[], Any]:
+    """:func:`cf2loc_jax.training.train.jit_update` on one device, its own copy of ``state``
+    donated, on the fixed batch ``host``: a callable that runs one step (keeping the new state) and
+    blocks."""
     import jax
+    import jax.numpy as jnp
 
     from cf2loc_jax.core import sharding
     from cf2loc_jax.training import train
 
-    model, state, tx, lr_fn = _state(config)
     mesh = sharding.make_mesh(1)
-    held = {"state": sharding.put_replicated(state, mesh)}
-    step = train.jit_train_step(model, tx, config, lr_fn, mesh, held["state"])
+    held = {"state": sharding.put_replicated(jax.tree.map(jnp.copy, state), mesh)}
+    step = train.jit_update(loss_fn, tx, lr_fn, mesh, held["state"], frozen)
     device_batch = sharding.put_batch(host, mesh)
 
     def one():
         held["state"], logs = step(held["state"], device_batch)
         return jax.block_until_ready(logs)
 
+    return one
+
+
+def our_step(config, host: dict) -> tuple[Callable[[], Any], float]:
+    """Our jitted update step (:func:`donated_step` of the stage-1 loss, as ``train.jit_train_step`` builds it) on the
+    fixed batch ``host``: a callable that runs one step (keeping the new state) and blocks, and
+    the seconds of compile + first step."""
+
+    from cf2loc_jax.training import train
+
+    model, state, tx, lr_fn = _state(config)
+    one = donated_step(train.stage1_loss_fn(model, config), tx, lr_fn, state, host)
     t0 = time.perf_counter()
     one()
     return one, time.perf_counter() - t0
@@ -303,7 +315,7 @@ def refiner_steps(batch: int) -> dict[str, Any]:
     import jax
     import jax.numpy as jnp
 
-    from cf2loc_jax.core import configlib, sharding
+    from cf2loc_jax.core import configlib
     from cf2loc_jax.data.feature_cache import FIELDS
     from cf2loc_jax.models import experiment
     from cf2loc_jax.training import cache, train
@@ -317,22 +329,12 @@ def refiner_steps(batch: int) -> dict[str, Any]:
     task = train.make_task(config, stage1)
     state, tx = train.create_state(task.model, config, jax.random.PRNGKey(0), STEPS_PER_EPOCH)
     lr_fn = train.lr_schedule(config.optim, STEPS_PER_EPOCH, config.train.epochs, config.train.max_steps)
-    mesh = sharding.make_mesh(1)
     host = experiment.example_batch(config, batch)
     host["wh"][:], host["resolution"][:], host["pose"][:], host["candidate"][:] = MAP_PX, RESOLUTION, POSE_PX, POSE_PX
     tokens = np.asarray(cache.frozen_path(config, stage1).fn(jnp.asarray(host["image"])))
     cached = {k: v for k, v in host.items() if k != "image"} | {FIELDS[2]: tokens}
-    fns = {}
-    for name, b in (("ours", host), ("ours_cached", cached)):
-        held = {"state": sharding.put_replicated(jax.tree.map(jnp.copy, state), mesh)}
-        step = train.jit_update(task.loss_fn, tx, lr_fn, mesh, held["state"], task.frozen)
-        device_batch = sharding.put_batch(b, mesh)
-
-        def one(step=step, held=held, device_batch=device_batch):
-            held["state"], logs = step(held["state"], device_batch)
-            return jax.block_until_ready(logs)
-
-        fns[name] = one
+    fns = {name: donated_step(task.loss_fn, tx, lr_fn, state, b, task.frozen)
+           for name, b in (("ours", host), ("ours_cached", cached))}
     return {"fns": fns, "host": host}
 
 
@@ -349,17 +351,7 @@ def official_refiner_step(official, host: dict) -> Callable[[], Any]:
     x = {"obs_img": nchw(host["image"]), "local_map": nchw(host["local_map"]), "candidate_pose": vec(host["candidate"]),
          "pose": vec(host["pose"]), "wh": vec(host["wh"]), "target_delta_xy_m": vec(host["target_dxy_m"]),
          "target_delta_theta": vec(host["target_dtheta"]), "score_target": vec(host["score_target"])}
-    trained = [p for p in m.parameters() if p.requires_grad]
-
-    def step():
-        optimizer.zero_grad(set_to_none=True)
-        loss = m.training_step(x, 0)
-        loss.backward()
-        t.nn.utils.clip_grad_norm_(trained, clip)
-        optimizer.step()
-        return loss
-
-    return step
+    return lightning_step(t, m, optimizer, x, clip)
 
 
 def refiner_rows(batch: int, rounds: int, why_not: str | None, threads: int) -> dict:
@@ -374,17 +366,7 @@ def refiner_rows(batch: int, rounds: int, why_not: str | None, threads: int) -> 
             fns["official"] = official_refiner_step(official, ours["host"])
         with bench.OthersCPU() as others:
             times = bench1.interleaved(fns, rounds, "refiner step")
-    out: dict[str, Any] = {k: bench1._summary(v) for k, v in times.items()}
-    out["cached_vs_uncached"] = round(bench1._paired_ratio(times["ours"], times["ours_cached"]), 3)
-    out["samples_per_s"] = {k: round(batch / (out[k]["median_ms"] / 1e3), 2) for k in times}
-    if why_not is None:
-        out["official_vs_ours"] = round(bench1._paired_ratio(times["official"], times["ours"]), 3)
-        out["official_vs_cached"] = round(bench1._paired_ratio(times["official"], times["ours_cached"]), 3)
-    else:
-        out["official"] = f"not measured: {why_not}"
-    out["others_cpu_share"] = others.share
-    out["config"], out["batch"] = REFINER_CONFIG_FILE, batch
-    return out
+    return dict(step_summary(times, batch, why_not, others.share), config=REFINER_CONFIG_FILE, batch=batch)
 
 
 def official_step(official, host: dict) -> Callable[[], Any]:
@@ -396,17 +378,38 @@ def official_step(official, host: dict) -> Callable[[], Any]:
     ox = official.inputs(host["image"], host["floorplan"], host["wh"])
     batch = (ox["image"], t.from_numpy(np.asarray(host["pose"], np.float32)), None, ox["floorplan"], ox["wh"],
              None, None, None)  # (obs_img, pose, ray, floorplan, wh, local_map, neg_local_map, neg_pose)
-    trained = [p for p in m.parameters() if p.requires_grad]
+    return lightning_step(t, m, optimizer, batch, clip)
+
+
+def lightning_step(torch, module, optimizer, batch, clip: float) -> Callable[[], Any]:
+    """What Lightning runs per step of ``module`` on ``batch``: ``training_step``, ``backward``,
+    ``clip_grad_norm_`` of the trained parameters, ``optimizer.step``; a callable running one."""
+    trained = [p for p in module.parameters() if p.requires_grad]
 
     def step():
         optimizer.zero_grad(set_to_none=True)
-        loss = m.training_step(batch, 0)
+        loss = module.training_step(batch, 0)
         loss.backward()
-        t.nn.utils.clip_grad_norm_(trained, clip)
+        torch.nn.utils.clip_grad_norm_(trained, clip)
         optimizer.step()
         return loss
 
     return step
+
+
+def step_summary(times: dict[str, list[float]], batch: int, why_not: str | None, share: float) -> dict:
+    """Per-call medians of interleaved ``ours``, ``ours_cached`` (and ``official``) steps, their
+    samples/s and paired ratios."""
+    out: dict[str, Any] = {k: bench1._summary(v) for k, v in times.items()}
+    out["cached_vs_uncached"] = round(bench1._paired_ratio(times["ours"], times["ours_cached"]), 3)
+    out["samples_per_s"] = {k: round(batch / (out[k]["median_ms"] / 1e3), 2) for k in times}
+    if why_not is None:
+        out["official_vs_ours"] = round(bench1._paired_ratio(times["official"], times["ours"]), 3)
+        out["official_vs_cached"] = round(bench1._paired_ratio(times["official"], times["ours_cached"]), 3)
+    else:
+        out["official"] = f"not measured: {why_not}"
+    out["others_cpu_share"] = share
+    return out
 
 
 def worker(quick: bool) -> dict:
@@ -435,15 +438,7 @@ def worker(quick: bool) -> dict:
                                                            if p.requires_grad)
         with bench.OthersCPU() as others:
             times = bench1.interleaved(fns, rounds, "training step")
-    step = {k: bench1._summary(v) for k, v in times.items()}
-    step["cached_vs_uncached"] = round(bench1._paired_ratio(times["ours"], times["ours_cached"]), 3)
-    step["samples_per_s"] = {k: round(batch / (step[k]["median_ms"] / 1e3), 2) for k in times}
-    if why_not is None:
-        step["official_vs_ours"] = round(bench1._paired_ratio(times["official"], times["ours"]), 3)
-        step["official_vs_cached"] = round(bench1._paired_ratio(times["official"], times["ours_cached"]), 3)
-    else:
-        step["official"] = f"not measured: {why_not}"
-    step["others_cpu_share"] = others.share
+    step = step_summary(times, batch, why_not, others.share)
     for dtype in ("float32", "bfloat16"):  # the loader must outrun the cached step
         cache_info[dtype]["reads_vs_cached_step"] = round(cache_info[dtype]["reads_per_s"]
                                                           / step["samples_per_s"]["ours_cached"], 1)

@@ -39,16 +39,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from typing import TYPE_CHECKING, Sequence
+from typing import Sequence
 
 import cv2
 import numpy as np
 
 from cf2loc_jax.core import errors
 from cf2loc_jax.floorplan import geometry as G
-
-if TYPE_CHECKING:
-    from cf2loc_jax.floorplan.plan import Floorplan
+from cf2loc_jax.floorplan.geometry import Plan
 
 ERROR, WARNING = "error", "warning"
 
@@ -106,12 +104,12 @@ def _within(d: float, tol: float) -> bool:
     return d <= tol + G.ROUNDING_SLACK_M
 
 
-def touch_tol(fp: Floorplan, cfg: CheckConfig) -> float:
+def touch_tol(fp: Plan, cfg: CheckConfig) -> float:
     """How far a door/window end or line may be from its wall: half the wall plus 2 px / 2 cm."""
     return fp.wall_thickness / 2 + along_tol(fp, cfg)
 
 
-def along_tol(fp: Floorplan, cfg: CheckConfig) -> float:
+def along_tol(fp: Plan, cfg: CheckConfig) -> float:
     """How far along the wall line an end may be off: ``max(end_tol_px px, end_tol_m)``."""
     return max(cfg.end_tol_px * fp.resolution, cfg.end_tol_m)
 
@@ -323,7 +321,7 @@ def _trim_span(st: _Door, crossings: list[tuple[int, float]], cfg: CheckConfig) 
 # --------------------------------------------------------------------------- checks
 
 
-def find_problems(fp: Floorplan, cfg: CheckConfig = CheckConfig()) -> list[Finding]:
+def find_problems(fp: Plan, cfg: CheckConfig = CheckConfig()) -> list[Finding]:
     """Every problem of ``fp`` (errors and warnings), in the order walls, doors, windows, rooms,
     free space, openings to the outside."""
     out: list[Finding] = []
@@ -378,12 +376,12 @@ def find_problems(fp: Floorplan, cfg: CheckConfig = CheckConfig()) -> list[Findi
     return out
 
 
-def _room_name(fp: Floorplan, i: int) -> str:
+def _room_name(fp: Plan, i: int) -> str:
     label = fp.room_labels[i] if len(fp.room_labels) == len(fp.rooms) else ""
     return f"room {i}" + (f" ({label})" if label else "")
 
 
-def _room_problems(fp: Floorplan, cfg: CheckConfig,
+def _room_problems(fp: Plan, cfg: CheckConfig,
                    extent: np.ndarray) -> tuple[list[int], list[tuple[int, float]], list[Finding]]:
     """Rooms that hold free space, simple rooms below the minimum area with their areas (what
     ``--fix`` drops from the rooms), and the findings."""
@@ -431,7 +429,7 @@ def _room_problems(fp: Floorplan, cfg: CheckConfig,
     return good, small, out
 
 
-def _opening_problems(fp: Floorplan, cfg: CheckConfig, usable: dict[str, np.ndarray]) -> list[Finding]:
+def _opening_problems(fp: Plan, cfg: CheckConfig, usable: dict[str, np.ndarray]) -> list[Finding]:
     """Doors and windows against the walls; walls against the doors."""
     wi = usable["wall"]
     walls = fp.walls[wi]
@@ -560,7 +558,7 @@ def _crossings(name: str, s: np.ndarray, st: _Door, walls: np.ndarray, wi: np.nd
     return out
 
 
-def _free_space_problems(fp: Floorplan, cfg: CheckConfig, rooms_ok: list[int]) -> list[Finding]:
+def _free_space_problems(fp: Plan, cfg: CheckConfig, rooms_ok: list[int]) -> list[Finding]:
     """No free space (an error) and rooms open to the outside (warnings)."""
     gray = G.render_gray(fp)
     room_px = G.polygon_mask([fp.rooms[i] for i in rooms_ok], fp.resolution, fp.height_px, fp.width_px)
@@ -572,7 +570,7 @@ def _free_space_problems(fp: Floorplan, cfg: CheckConfig, rooms_ok: list[int]) -
     return _open_to_outside(fp, cfg, gray, room_px, rooms_ok)
 
 
-def _open_to_outside(fp: Floorplan, cfg: CheckConfig, gray: np.ndarray, room_px: np.ndarray,
+def _open_to_outside(fp: Plan, cfg: CheckConfig, gray: np.ndarray, room_px: np.ndarray,
                      rooms_ok: list[int]) -> list[Finding]:
     """Openings through which the white region of a room reaches the raster's border: rays cast
     from the room through them leave the plan (and hit the range cap)."""
@@ -614,7 +612,7 @@ class _Work:
     """A plan under repair, with the input file's number of each of its walls and doors (so
     that every change names them as the user's file does)."""
 
-    fp: Floorplan
+    fp: Plan
     wall_ids: tuple[int, ...]
     door_ids: tuple[int, ...]
 
@@ -639,7 +637,7 @@ class _Work:
                                    door_ids=self.door_ids if ids is None else tuple(ids))
 
 
-def _drop_zero_length(fp: Floorplan, changes: list[str]) -> _Work:
+def _drop_zero_length(fp: Plan, changes: list[str]) -> _Work:
     kept, ids = {}, {}
     for kind, name in (("wall", "walls"), ("door", "doors"), ("window", "windows")):
         segs = getattr(fp, name)
@@ -787,7 +785,7 @@ def _drop_small_rooms(work: _Work, cfg: CheckConfig, changes: list[str]) -> _Wor
                                                             room_labels=labels))
 
 
-def repair(fp: Floorplan, cfg: CheckConfig = CheckConfig()) -> tuple[Floorplan, list[str]]:
+def repair(fp: Plan, cfg: CheckConfig = CheckConfig()) -> tuple[Plan, list[str]]:
     """The plan with the safe repairs applied (module docstring) and a line per change."""
     changes: list[str] = []
     work = _drop_zero_length(fp, changes)
@@ -803,6 +801,6 @@ def repair(fp: Floorplan, cfg: CheckConfig = CheckConfig()) -> tuple[Floorplan, 
     return out, changes + cut
 
 
-def rounded(fp: Floorplan) -> Floorplan:
+def rounded(fp: Plan) -> Plan:
     """``fp`` as its JSON file will read back (coordinates rounded)."""
     return type(fp).from_dict(fp.to_dict(), validate=False)

@@ -12,15 +12,38 @@ import dataclasses
 import math
 import os
 import tempfile
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import Any, Protocol, Sequence, TypeVar
 
 import cv2
 import numpy as np
 
 from cf2loc_jax.core.errors import InputError
 
-if TYPE_CHECKING:
-    from cf2loc_jax.floorplan.plan import Floorplan
+class PlanLike(Protocol):
+    """What this layer and the checker read of a plan (:class:`cf2loc_jax.floorplan.plan.Floorplan`,
+    a dataclass: repairs return ``dataclasses.replace`` copies of it), so that neither imports the
+    module above them."""
+
+    walls: np.ndarray
+    doors: np.ndarray
+    windows: np.ndarray
+    rooms: tuple[np.ndarray, ...]
+    room_labels: tuple[str, ...]
+    resolution: float
+    width_px: int
+    height_px: int
+    wall_thickness: float
+
+    @property
+    def width_m(self) -> float: ...
+
+    @property
+    def height_m(self) -> float: ...
+
+    def to_dict(self) -> dict: ...
+
+
+Plan = TypeVar("Plan", bound=PlanLike)  # a repair returns the kind of plan it was given
 
 MAX_RASTER_PX = 20000  # refuse rasters whose side exceeds this (a resolution typo)
 MIN_SEGMENT_M = 1e-4  # shorter walls/doors/windows count as zero-length
@@ -139,9 +162,9 @@ def _subtract_segment(wall: np.ndarray, door: np.ndarray, tol: float,
 COVERED_ACTIONS = ("error", "remove")
 
 
-def cut_door_gaps(fp: Floorplan, tol_m: float | None = None, on_covered: str = "error",
+def cut_door_gaps(fp: Plan, tol_m: float | None = None, on_covered: str = "error",
                   parallel_deg: float = PARALLEL_DEG, door_ids: Sequence[int] | None = None,
-                  wall_ids: Sequence[int] | None = None) -> tuple[Floorplan, list[str]]:
+                  wall_ids: Sequence[int] | None = None) -> tuple[Plan, list[str]]:
     """``fp`` with a gap cut for every door, and one line per change.
 
     Every wall piece a door segment runs along (within ``parallel_deg``, and within ``tol_m`` of
@@ -216,7 +239,7 @@ def _fill_polygons(img: np.ndarray, polys: Sequence[np.ndarray], resolution: flo
         cv2.fillPoly(img, [_cv_points(p, resolution) for p in polys], color, cv2.LINE_8, _CV_SHIFT)
 
 
-def render_gray(fp: Floorplan) -> np.ndarray:
+def render_gray(fp: Plan) -> np.ndarray:
     """S3D/F3Loc ``map.png``: uint8 ``[H, W]``, walls as 1-px lines of 0 on 255."""
     img = np.full((fp.height_px, fp.width_px), 255, dtype=np.uint8)
     _draw_segments(img, fp.walls, fp.resolution, 0, None)
@@ -251,7 +274,7 @@ def polygon_mask(polys: Sequence[np.ndarray], resolution: float, height_px: int,
     return mask
 
 
-def free_mask(fp: Floorplan) -> np.ndarray:
+def free_mask(fp: Plan) -> np.ndarray:
     """bool ``[H, W]``: pixels centred inside a room and not on a wall line (where poses may be)."""
     return polygon_mask(fp.rooms, fp.resolution, fp.height_px, fp.width_px) & (render_gray(fp) == 255)
 
