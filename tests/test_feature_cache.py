@@ -281,4 +281,135 @@ def test_refiner_cache_cli_build_check_and_train(trained_run, trained_refiner, t
         f.write(b"\x00" * 8 if f.read(8) != b"\x00" * 8 else b"\x01" * 8)
     with pytest.raises(SystemExit) as e:
         cache.main(["check", out])
-    assert e.value.code == 2 and "sha256 differs" in capsys.readouterr().err
+    err = capsys.readouterr().err  # the record read at opening may already find it (riegeli's hash)
+    assert e.value.code == 2 and shard in err and ("sha256 differs" in err or "unreadable cache shard" in err)
+
+
+def _cli_error(capsys, main, argv) -> str:
+    """``main(argv)`` exits 2 with one ``error:`` line; returns it."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and len(err.splitlines()) == 1 and err.startswith("error: "), err
+    assert "Traceback" not in err
+    return err
+
+
+def _edit_manifest(root, edit) -> None:
+    path = os.path.join(root, feature_cache.MANIFEST)
+    m = json.load(open(path))
+    edit(m)
+    json.dump(m, open(path, "w"))
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda m: m["splits"]["train"].pop("shards"), "no list of shards"),
+    (lambda m: m.update(splits=[1, 2]), "bad splits"),
+    (lambda m: m["splits"].update(train=7), "not an object"),
+    (lambda m: m["splits"]["train"].update(num_frames="10"), "num_frames must be"),
+    (lambda m: m["splits"]["train"].update(shard_size=0), "shard_size must be"),
+    (lambda m: m["splits"]["train"]["shards"].__setitem__(1, "x"), "shard 1 must be an entry"),
+    (lambda m: m["splits"]["train"]["shards"][0].pop("sha256"), "needs bytes"),
+    (lambda m: m["splits"]["train"]["shards"].pop(), "marked complete with 2 of 3"),
+    (lambda m: m.update(shape=[3, 3]), "the manifest does not describe these features"),
+    (lambda m: m.update(shape=[6]), None),  # same record size: accepted (the loader reads 6 values)
+    (lambda m: m.update(shape=[2, "3"]), "bad dtype or shape"),
+])
+def test_cache_check_refuses_odd_manifests_in_one_line(tmp_path, capsys, edit, needle):
+    root, _ = _store(tmp_path)
+    _edit_manifest(root, edit)
+    if needle is None:
+        cache.main(["check", root])
+        assert json.loads(capsys.readouterr().out)["ok"]
+        return
+    err = _cli_error(capsys, cache.main, ["check", root])
+    assert needle in err and feature_cache.MANIFEST in err or "array_record" in err, err
+
+
+def _fake_train_cache(tiny_dataset, tmp_path, shape=(2, 6, 24)):
+    """A cache of random features with the tiny train split's frames (what the loader checks)."""
+    ds = experiment.open_split(frozen_config(tiny_dataset), "train", progress=False)
+    feats = np.random.default_rng(1).normal(size=(len(ds), *shape)).astype(np.float32)
+    out = str(tmp_path / "fake_cache")
+    w = StoreWriter(out, FP, shape, "float32", 3)
+    for s in w.begin("train", len(ds), feature_cache.frames_sha256(ds)):
+        w.write_shard("train", s, feats[s * 3:(s + 1) * 3])
+    return out, ds
+
+
+def _swap(a, b):
+    tmp = a + ".swap"
+    os.replace(a, tmp)
+    os.replace(b, a)
+    os.replace(tmp, b)
+
+
+def _flip_byte(path, at=100):
+    with open(path, "rb+") as f:
+        f.seek(at)
+        old = f.read(1)
+        f.seek(at)
+        f.write(bytes([old[0] ^ 0xFF]))
+
+
+@pytest.mark.parametrize("damage", ["swap", "flip"])
+def test_training_refuses_a_swapped_or_altered_shard_before_the_first_step(tiny_dataset, tmp_path, damage):
+    out, ds = _fake_train_cache(tiny_dataset, tmp_path)
+    shards = [os.path.join(out, "train", feature_cache.shard_name(k)) for k in range(2)]
+    assert os.path.getsize(shards[0]) == os.path.getsize(shards[1])  # sizes and record counts agree
+    FeatureStore.open(out)  # what opening alone checks passes
+    _swap(*shards) if damage == "swap" else _flip_byte(shards[1], 2000)
+    FeatureStore.open(out)  # still passes: inside a later record, sizes and counts unchanged
+    c = frozen_config(tiny_dataset, **{"data.feature_cache": out, "train.max_steps": 12})
+    with pytest.raises(InputError, match=r"features-0000[01]\.array_record: sha256 differs.*rerun the same"):
+        train.train_and_evaluate(c, str(tmp_path / "run"), progress=False)
+    assert not list((tmp_path / "run").glob("checkpoints/*/[0-9]*"))  # no step was taken
+    with pytest.raises(InputError, match="sha256 differs"):
+        stage1_loader(ds, experiment.data_config(c), training=True)
+
+
+def test_a_rebuild_repairs_a_damaged_cache(tmp_path, capsys):
+    root, feats = _store(tmp_path)
+    shards = [os.path.join(root, "train", feature_cache.shard_name(k)) for k in range(3)]
+    _swap(shards[0], shards[1])
+    w = StoreWriter(root, FP, (2, 3), "float32", 4)
+    assert w.begin("train", 10, "frames") == [0, 1, 2]  # from the first shard whose sha256 differs
+    for s in range(3):
+        w.write_shard("train", s, feats[s * 4:(s + 1) * 4])
+    assert FeatureStore.open(root).verify() == []
+    # An unreadable manifest over a cache's own files: built anew (with a warning), not refused forever.
+    open(os.path.join(root, feature_cache.MANIFEST), "w").write("{trunc")
+    capsys.readouterr()
+    w = StoreWriter(root, FP, (2, 3), "float32", 4)
+    assert "unreadable cache manifest" in capsys.readouterr().err
+    assert w.begin("train", 10, "frames") == [0, 1, 2]
+    for s in range(3):
+        w.write_shard("train", s, feats[s * 4:(s + 1) * 4])
+    split = FeatureStore.open(root).split("train", 10, verify=True)
+    np.testing.assert_array_equal(np.stack([split[i] for i in range(10)]), feats)
+    # ... but a damaged manifest beside files that are not the cache's is still refused.
+    open(os.path.join(root, "notes.txt"), "w").write("mine")
+    open(os.path.join(root, feature_cache.MANIFEST), "w").write("{trunc")
+    with pytest.raises(InputError, match="unreadable cache manifest"):
+        StoreWriter(root, FP, (2, 3), "float32", 4)
+
+
+def test_a_shard_altered_after_opening_is_one_line(tmp_path):
+    root, _ = _store(tmp_path)
+    split = FeatureStore.open(root).split("train", 10, verify=True)
+    path = os.path.join(root, "train", feature_cache.shard_name(1))
+    size = os.path.getsize(path)
+    with open(path, "rb+") as f:
+        f.seek(size // 3)
+        f.write(b"\x55" * (size // 3))
+    with pytest.raises(InputError, match="features-00001.array_record"):
+        split[5]
+
+
+@pytest.mark.parametrize("value", [",", "train,", " "])
+def test_cache_build_empty_split_names_is_one_line_and_makes_nothing(tmp_path, capsys, value):
+    out = tmp_path / "never"
+    err = _cli_error(capsys, cache.main, ["build", "--config", "configs/synthetic.py", "--out", str(out),
+                                          "--split", value])
+    assert "--split" in err and not out.exists()

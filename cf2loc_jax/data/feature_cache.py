@@ -14,8 +14,10 @@ reads it natively, it streams sequentially and reads one record by index without
 record per frame holding the raw bytes of a ``shape`` array (bf16 as its 16-bit pattern). A shard is
 written to a temporary name, flushed and renamed, then entered in ``cache.json`` (itself replaced
 atomically): a build that stops (killed, disk full) leaves only complete shards, and the next build
-resumes after them. Opening checks every listed shard's size and record count (a truncated shard is
-an error); :meth:`FeatureStore.verify` also checks the sha256.
+resumes after them. Opening checks every listed shard's size, record count and record size (a
+truncated shard is an error); :meth:`FeatureStore.verify` and the training stream
+(``split(..., verify=True)``) also check the sha256 (a swapped or altered shard is refused before
+the first step), and a rebuild rewrites every shard whose sha256 differs.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 from typing import Any
 
 import ml_dtypes
@@ -37,6 +40,8 @@ DTYPES = {"float32": np.float32, "bfloat16": ml_dtypes.bfloat16}
 # The batch field a cached feature replaces the photo with, per stage: stage 1 reads the backbone's
 # features on the token grid, the refiner the frozen stage-1 image tokens.
 FIELDS = {1: "image_grid", 2: "image_tokens"}
+# What a damaged shard's error says to do: a rebuild into the same folder rewrites it.
+REPAIR = "rerun the same python -m cf2loc_jax.cache build to rewrite it"
 
 
 def shard_name(index: int) -> str:
@@ -74,9 +79,51 @@ def read_manifest(root: str) -> dict:
         raise InputError(f"not a {FORMAT} v{VERSION} manifest", path)
     if not isinstance(m.get("fingerprint"), dict) or not m["fingerprint"]:
         raise InputError("the cache has no fingerprint: rebuild it", path)
-    if m.get("dtype") not in DTYPES or not isinstance(m.get("shape"), list):
+    shape = m.get("shape")
+    if (m.get("dtype") not in DTYPES or not isinstance(shape, list) or not shape
+            or not all(_is_int(x) and x >= 1 for x in shape)):
         raise InputError(f"bad dtype or shape in the manifest ({m.get('dtype')!r}, {m.get('shape')!r})", path)
+    splits = m.get("splits", {})
+    if not isinstance(splits, dict):
+        raise InputError(f"bad splits in the manifest (a {type(splits).__name__}, not an object)", path)
+    for split, entry in splits.items():
+        _check_entry(split, entry, path)
     return m
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _check_entry(split: str, entry: Any, path: str) -> None:
+    """One split of the manifest has the fields the store reads, of the right kinds and consistent."""
+    def bad(what: str):
+        return InputError(f"split {split!r} of the manifest: {what}", path)
+
+    if not isinstance(entry, dict):
+        raise bad("not an object")
+    for key in ("num_frames", "shard_size"):
+        if not _is_int(entry.get(key)) or entry[key] < (1 if key == "shard_size" else 0):
+            raise bad(f"{key} must be a {'positive' if key == 'shard_size' else 'non-negative'} integer, "
+                      f"got {entry.get(key)!r}")
+    shards = entry.get("shards")
+    if not isinstance(shards, list):
+        raise bad(f"no list of shards (got {shards!r})")
+    total = -(-entry["num_frames"] // entry["shard_size"])
+    if len(shards) > total:
+        raise bad(f"{len(shards)} shards listed for {entry['num_frames']} frames in shards of {entry['shard_size']}")
+    if not isinstance(entry.get("complete", False), bool):
+        raise bad(f"complete must be true or false, got {entry.get('complete')!r}")
+    if entry.get("complete") and len(shards) != total:
+        raise bad(f"marked complete with {len(shards)} of {total} shards")
+    for k, sh in enumerate(shards):
+        if not isinstance(sh, dict) or sh.get("file") != shard_name(k):
+            raise bad(f"shard {k} must be an entry for {shard_name(k)}, got {sh!r:.80}")
+        lo, hi = k * entry["shard_size"], min((k + 1) * entry["shard_size"], entry["num_frames"])
+        if (not _is_int(sh.get("bytes")) or sh["bytes"] < 0 or not isinstance(sh.get("sha256"), str)
+                or sh.get("frames") != [lo, hi]):
+            raise bad(f"shard {sh['file']} needs bytes (an integer), sha256 (a string) and frames [{lo}, {hi}], "
+                      f"got {sh.get('bytes')!r}, {sh.get('sha256')!r:.70}, {sh.get('frames')!r:.40}")
 
 
 def frames_sha256(ds) -> str:
@@ -131,7 +178,10 @@ class SplitFeatures:
         reader = self._readers.get(s)
         if reader is None:
             reader = self._readers[s] = ArrayRecordReader(self.path(s), "readahead_buffer_size:0")
-        (raw,) = reader.read([r])
+        try:
+            (raw,) = reader.read([r])
+        except Exception as e:  # a shard changed after it was opened: riegeli's hash mismatch
+            raise InputError(f"unreadable cache shard ({str(e).splitlines()[0][:120]}): {REPAIR}", self.path(s)) from None
         out = np.frombuffer(raw, DTYPES[self.dtype])
         if out.size != int(np.prod(self.shape)):
             raise InputError(f"frame {i}: record of {out.size} values, expected shape {self.shape}", self.path(s))
@@ -159,17 +209,28 @@ class FeatureStore:
             for k, sh in enumerate(entry["shards"]):
                 path = os.path.join(root, split, sh["file"])
                 if not os.path.isfile(path):
-                    raise InputError(f"missing cache shard {sh['file']} of split {split}", path)
+                    raise InputError(f"missing cache shard {sh['file']} of split {split}: {REPAIR}", path)
                 if os.path.getsize(path) != sh["bytes"]:
                     raise InputError(f"truncated or changed cache shard ({os.path.getsize(path)} bytes, "
-                                     f"written {sh['bytes']})", path)
+                                     f"written {sh['bytes']}): {REPAIR}", path)
                 want = min(entry["shard_size"], entry["num_frames"] - k * entry["shard_size"])
                 try:
                     n = ArrayRecordReader(path).num_records()
                 except Exception as e:  # the reader's own errors (a corrupt footer) are not Python ones
-                    raise InputError(f"unreadable cache shard ({str(e).splitlines()[0][:120]})", path) from None
+                    raise InputError(f"unreadable cache shard ({str(e).splitlines()[0][:120]}): {REPAIR}",
+                                     path) from None
                 if n != want:
-                    raise InputError(f"cache shard holds {n} frames, expected {want}", path)
+                    raise InputError(f"cache shard holds {n} frames, expected {want}: {REPAIR}", path)
+                size = int(np.prod(m["shape"])) * np.dtype(DTYPES[m["dtype"]]).itemsize
+                try:
+                    got = len(ArrayRecordReader(path, "readahead_buffer_size:0").read([0])[0]) if n else size
+                except Exception as e:
+                    raise InputError(f"unreadable cache shard ({str(e).splitlines()[0][:120]}): {REPAIR}",
+                                     path) from None
+                if got != size:
+                    raise InputError(f"cache shard records are {got} bytes, the manifest's shape {m['shape']} of "
+                                     f"{m['dtype']} is {size} bytes: the manifest does not describe these features",
+                                     path)
         return cls(root, m)
 
     def require(self, expected: dict) -> None:
@@ -179,8 +240,10 @@ class FeatureStore:
             raise InputError("the feature cache was built for something else (" + "; ".join(differ)
                              + "): rebuild it for this config", self.root)
 
-    def split(self, name: str, num_frames: int | None = None, frames_sha256: str | None = None) -> SplitFeatures:
-        """The reader of split ``name``; ``num_frames`` and ``frames_sha256`` (the dataset's) must match."""
+    def split(self, name: str, num_frames: int | None = None, frames_sha256: str | None = None,
+              verify: bool = False) -> SplitFeatures:
+        """The reader of split ``name``; ``num_frames`` and ``frames_sha256`` (the dataset's) must match;
+        ``verify``: every shard's sha256 too (the first that differs is one line)."""
         entry = self.manifest.get("splits", {}).get(name)
         if entry is None:
             raise InputError(f"the feature cache has no {name} split (it has {sorted(self.manifest.get('splits', {}))}): "
@@ -191,23 +254,45 @@ class FeatureStore:
         if frames_sha256 is not None and entry.get("frames_sha256") != frames_sha256:
             raise InputError(f"the cache's {name} split was built from other frames (paths or file sizes differ): "
                              "rebuild it for this dataset", self.root)
+        if verify:
+            bad = self.verify([name])
+            if bad:
+                raise InputError(f"{bad[0]} ({len(bad)} of {len(entry['shards'])} shards of the {name} split "
+                                 f"differ: swapped, altered or rewritten since the build): {REPAIR}",
+                                 self.root)
         return SplitFeatures(self.root, name, entry, self.shape, self.dtype)
 
     def bytes_per_frame(self) -> float:
         """Disk per frame (shards over frames, every split)."""
-        sizes = [(sh["bytes"], sh["frames"][1] - sh["frames"][0]) for e in self.manifest["splits"].values()
+        sizes = [(sh["bytes"], sh["frames"][1] - sh["frames"][0]) for e in self.manifest.get("splits", {}).values()
                  for sh in e["shards"]]
         return sum(b for b, _ in sizes) / max(sum(n for _, n in sizes), 1)
 
-    def verify(self) -> list[str]:
-        """Every shard's sha256 against the manifest; returns the problems (empty when sound)."""
+    def verify(self, splits: list[str] | None = None) -> list[str]:
+        """Every shard's sha256 (of ``splits``, default all) against the manifest; returns the
+        problems (empty when sound)."""
         problems = []
         for split, entry in self.manifest.get("splits", {}).items():
+            if splits is not None and split not in splits:
+                continue
             for sh in entry["shards"]:
                 path = os.path.join(self.root, split, sh["file"])
                 if sha256_file(path) != sh["sha256"]:
                     problems.append(f"{path}: sha256 differs from the manifest")
         return problems
+
+
+def _only_cache_files(root: str) -> bool:
+    """``root`` holds only what a build writes: the manifest (and its temporary) and split folders
+    of shards."""
+    for name in os.listdir(root):
+        full = os.path.join(root, name)
+        if name in (MANIFEST, MANIFEST + ".tmp") and os.path.isfile(full):
+            continue
+        if not os.path.isdir(full) or not all(f.startswith("features-") and f.endswith((".array_record", ".tmp"))
+                                              for f in os.listdir(full)):
+            return False
+    return True
 
 
 class StoreWriter:
@@ -220,15 +305,24 @@ class StoreWriter:
         self.root = root
         os.makedirs(root, exist_ok=True)
         path = os.path.join(root, MANIFEST)
+        m = None
         if os.path.exists(path):
-            m = read_manifest(root)
+            try:
+                m = read_manifest(root)
+            except InputError as e:
+                if not _only_cache_files(root):
+                    raise
+                # A damaged manifest of a folder that holds nothing but a cache's files: the shards
+                # cannot be trusted without it, so the cache is built anew over them.
+                print(f"warning: {e}; building the cache anew", file=sys.stderr)
+        if m is not None:
             differ = fingerprint_differences(m["fingerprint"], fingerprint)
             if m["shape"] != list(shape) or m["dtype"] != dtype:
                 differ.append(f"shape/dtype: cache {m['shape']}/{m['dtype']}, now {list(shape)}/{dtype}")
             if differ:
                 raise InputError("the folder holds a feature cache of something else (" + "; ".join(differ)
                                  + "): use another --out", root)
-        elif os.listdir(root):
+        elif not os.path.exists(path) and os.listdir(root):
             raise InputError("--out is a non-empty folder that is not a feature cache", root)
         else:
             m = {"format": FORMAT, "version": VERSION, "fingerprint": fingerprint, "shape": list(shape),
@@ -253,10 +347,12 @@ class StoreWriter:
             self._save()
         os.makedirs(os.path.join(self.root, split), exist_ok=True)
         total = -(-num_frames // self.shard_size)
-        # Keep the written shards up to the first one that is gone or not the size it was written.
+        # Keep the written shards up to the first one that is gone, not the size it was written or
+        # not its sha256 (swapped, altered): it and those after it are written again.
         for k, sh in enumerate(entry["shards"]):
             path = os.path.join(self.root, split, sh["file"])
-            if not os.path.isfile(path) or os.path.getsize(path) != sh["bytes"]:
+            if (not os.path.isfile(path) or os.path.getsize(path) != sh["bytes"]
+                    or sha256_file(path) != sh["sha256"]):
                 del entry["shards"][k:]
                 break
         entry["complete"] = len(entry["shards"]) == total

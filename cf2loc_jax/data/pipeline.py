@@ -114,7 +114,10 @@ class BatchLoader:
         self.features = None  # the training stream reads the frozen image path from the cache
         if self.training and config.feature_cache:
             store = feature_cache.FeatureStore.open(config.feature_cache)
-            self.features = store.split(dataset.split, len(dataset), feature_cache.frames_sha256(dataset))
+            # Every shard's sha256 before the first step: a swapped or altered shard is one line, not
+            # wrong features (or a reader's hash error steps later).
+            self.features = store.split(dataset.split, len(dataset), feature_cache.frames_sha256(dataset),
+                                        verify=True)
         self._spec = batch_spec(config, stage, self._num_rays, None if self.features is None else self.features.shape)
         self._batches = self._build()
         self._next = 0

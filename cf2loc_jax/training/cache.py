@@ -144,11 +144,11 @@ def build(config: ml_collections.ConfigDict, out: str, splits: tuple[str, ...], 
     """Compute and store the frozen features of every frame of ``splits``; resumes a partial build.
     Returns ``{split: frames written now}``."""
     path = frozen_path(config, stage1)
+    datasets = {split: experiment.open_split(config, split, progress=False) for split in splits}  # before --out is made
     writer = StoreWriter(out, path.fingerprint, path.shape, dtype, shard_size)
     data_cfg = experiment.data_config(config)
     written = {}
-    for split in splits:
-        ds = experiment.open_split(config, split, progress=False)
+    for split, ds in datasets.items():
         pending = writer.begin(split, len(ds), frames_sha256(ds))
         written[split] = 0
         bar = tqdm(total=len(ds), initial=len(ds) - sum(min(shard_size, len(ds) - i * shard_size) for i in pending),
@@ -195,17 +195,23 @@ def main(argv: list[str] | None = None) -> None:
         if problems:
             raise InputError(f"{len(problems)} corrupt shard(s): " + "; ".join(problems), args.cache)
         print(json.dumps({"cache": args.cache, "ok": True, "dtype": store.dtype, "shape": list(store.shape),
-                          "splits": {k: v["num_frames"] for k, v in store.manifest["splits"].items()}}))
+                          "splits": {k: v["num_frames"] for k, v in store.manifest.get("splits", {}).items()}}))
         return
     validate.at_least(args.shard_size, 1, "--shard-size")
     validate.at_least(args.batch_size, 1, "--batch-size")
+    if args.split is not None:
+        splits = tuple(s.strip() for s in args.split.split(","))
+        if not all(splits):
+            raise InputError(f"--split: {args.split!r} is not a comma-separated list of split names, e.g. train,val")
     validate.output_dir(args.out, "--out")
     runtime.configure_cli()
     config = configlib.load(args.config, overrides)
     stage1 = None
     if config.stage == 2:
         config, stage1 = with_stage1(config, args.workdir)
-    splits = tuple(s for s in (args.split or config.dataset.train_split).split(",") if s)
+    if args.split is None:
+        splits = (config.dataset.train_split,)
+    splits = tuple(dict.fromkeys(splits))
     t0 = time.perf_counter()
     written = build(config, args.out, splits, args.dtype, args.shard_size, args.batch_size, stage1,
                     not args.no_progress)
