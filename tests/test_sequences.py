@@ -327,7 +327,14 @@ BAD = {
     "no map": (lambda d: os.remove(d / "map.png"), "map.png", "map file missing"),
     "pose off the map": (lambda d: _edit_lines(d / "poses_map.txt", lambda ls: ls[:2] + ["99999 10 0 0 0\n"] + ls[3:]), "poses_map.txt", "line 3"),
     "bad kidnap frame": (lambda d: (d / "sequence.json").write_text(json.dumps({"kidnap_frame": 9})), "sequence.json", "kidnap_frame"),
+    "symmetry a string": (lambda d: _edit_json(d / "scene.json", symmetry="mirror"), "scene.json", "symmetry must be"),
+    "symmetry a list": (lambda d: _edit_json(d / "scene.json", symmetry=["rot180"]), "scene.json", "symmetry must be"),
+    "scene.json not JSON": (lambda d: (d / "scene.json").write_text("{"), "scene.json", "not valid JSON"),
 }
+
+
+def _edit_json(path, **changes):
+    path.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
 
 
 @pytest.mark.parametrize("case", sorted(BAD))
@@ -410,3 +417,39 @@ def test_cli_bad_walk_settings(tmp_path, capsys, args, message):
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and message in err[0], err
     assert not (tmp_path / "x").exists()
+
+
+def test_check_flags_an_odometry_step_longer_than_the_floorplan(clean, tmp_path):
+    """A 1e6 m step: data.check names the step (with or without the truth); reading the walk still works."""
+    root, d = _copy(clean, tmp_path)
+    _edit_lines(d / "odometry.txt", lambda ls: [ls[0]] + ["1000000 0 0\n" if i == 2 else line
+                                                          for i, line in enumerate(ls[1:])])
+    report = C.check_dataset(root, "s3d", progress=False)
+    found = [p.message for _, p in report.rows if p.path.endswith("odometry.txt")]
+    assert len(found) == 1 and "step 2 (frame 2 to 3) moves 1e+06 m" in found[0], report.table()
+    for f in ("poses_map.txt", "depth40.txt", "semantic40.txt"):
+        os.remove(d / f)
+    report = C.check_dataset(root, "s3d", progress=False)
+    assert any("moves 1e+06 m" in p.message for _, p in report.rows), report.table()
+    clean_report = C.check_dataset(clean / "sequences", "s3d", progress=False)
+    assert not any("moves" in p.message for _, p in clean_report.rows)
+
+
+def test_a_rerun_removes_the_temporary_folder_of_a_killed_build(tmp_path):
+    """A build killed with SIGKILL leaves ``.OUT.tmp-PID-*``; the next build of OUT removes it (its
+    process is gone) and keeps a running build's own."""
+    import subprocess
+    import sys
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".out.tmp-{dead.pid}-abcd"
+    (stale / "sequences").mkdir(parents=True)
+    running = tmp_path / f".out.tmp-{os.getpid()}-efgh"
+    running.mkdir()
+    other = tmp_path / ".other.tmp-1-x"  # another output's: not ours to remove
+    other.mkdir()
+    spec = dataclasses.replace(_spec(), scenes=1, val_fraction=0.0, trajectories=T.TrajectoryConfig())
+    W.write_dataset(tmp_path / "out", spec, progress=False)
+    assert not stale.exists() and running.exists() and other.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([running.name, other.name, "out"])

@@ -2,6 +2,7 @@
 motion, observation and estimate of the histogram filter; one whole CF2Loc frame on a tiny run."""
 
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -253,3 +254,161 @@ def test_tracking_bad_inputs_are_one_line(walks, trained_refiner, tmp_path, caps
     err = capsys.readouterr().err
     assert e.value.code == 2 and "odometry.txt" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "b" / "poses.jsonl").exists()
+
+
+def _one_line_error(capsys, main, argv) -> str:
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and len(err.splitlines()) == 1 and err.startswith("error: "), err
+    return err
+
+
+@pytest.mark.parametrize("flags, needle", [
+    (["--methods", ","], "--methods names no method"),
+    (["--methods", "cf2loc,bogus"], "unknown method(s) bogus"),
+    (["--batch-size", "0"], "--batch-size"),
+    (["--batch-size", "-1"], "--batch-size"),
+    (["--split", "bogus"], "bogus"),
+    (["--calibrate-on", "bogus"], "bogus"),
+    (["--calibrate-on", "test"], "is the split being scored"),
+    (["--raymatch-cache", "A_FILE"], "--raymatch-cache exists and is a file"),
+    (["--config.tracking.init_uniform=-5"], "tracking.init_uniform must be an integer >= 0"),
+])
+def test_evaluate_sequences_checks_its_arguments_before_any_work(walks, tmp_path, capsys, flags, needle):
+    """One line, exit 2, before a checkpoint is read (the one given does not exist) or a walk tracked."""
+    (tmp_path / "a_file").write_text("x")
+    flags = [str(tmp_path / "a_file") if f == "A_FILE" else f for f in flags]
+    err = _one_line_error(capsys, _evaluate, ["--sequences", str(walks), "--checkpoint", str(tmp_path / "no_run"),
+                                              "--out", str(tmp_path / "ev"), "--no-progress", *flags])
+    assert needle in err and "no_run" not in err, err
+    assert not (tmp_path / "ev").exists()
+
+
+def _walk_copy(walks, tmp_path, name="walk"):
+    import shutil
+
+    seq = next(p for p in sorted(walks.iterdir()) if p.is_dir())
+    dst = tmp_path / name
+    shutil.copytree(seq, dst)
+    return dst
+
+
+@pytest.mark.parametrize("summary, needle", [
+    ({"settings": {"thresholds": {"cf2loc": "0.5"}}}, "got '0.5'"),
+    ({"settings": {"thresholds": {"cf2loc": [0.5]}}}, "got [0.5]"),
+    ({"settings": {"thresholds": {"cf2loc": True}}}, "got True"),
+    ({"settings": {"thresholds": {"cf2loc": 7}}}, "got 7"),
+    ({"settings": {"thresholds": {"cf2loc": -1}}}, "got -1"),
+    ('{"settings": {"thresholds": {"cf2loc": NaN}}}', "got nan"),
+])
+def test_track_refuses_a_bad_calibration_threshold(walks, tmp_path, capsys, summary, needle):
+    import json
+
+    from cf2loc_jax import track
+
+    cal = tmp_path / "summary.json"
+    cal.write_text(summary if isinstance(summary, str) else json.dumps(summary))
+    err = _one_line_error(capsys, track.main, [str(_walk_copy(walks, tmp_path)), "--checkpoint", str(tmp_path / "no_run"),
+                                               "--out", str(tmp_path / "t"), "--calibration", str(cal), "--no-progress"])
+    assert "summary.json" in err and "confidence in [0, 1]" in err and needle in err, err
+
+
+def test_track_refuses_bad_walks_and_flags_before_loading(walks, tmp_path, capsys):
+    import json
+
+    from cf2loc_jax import track
+
+    def run(seq, *flags):
+        return _one_line_error(capsys, track.main, [str(seq), "--checkpoint", str(tmp_path / "no_run"),
+                                                    "--out", str(tmp_path / "t"), "--no-progress", *flags])
+
+    assert "not a walk folder" in run(walks)  # a root of many walks: not silently its first test walk
+    walk = _walk_copy(walks, tmp_path)
+    assert "--picture-px must be at most" in run(walk, "--picture-px", "40000")
+    assert "tracking.init_uniform must be an integer >= 0" in run(walk, "--config.tracking.init_uniform=-5")
+    assert "tracking.sigma_m must be a finite number > 0" in run(walk, "--config.tracking.sigma_m=0")
+    scene = walk / "scene.json"
+    scene.write_text(json.dumps({**json.loads(scene.read_text()), "symmetry": "mirror"}))
+    err = run(walk)
+    assert "scene.json" in err and "symmetry must be" in err
+    assert not (tmp_path / "t").exists()
+
+
+def test_walks_of_different_lengths_and_without_truth_evaluate(walks, trained_run, tmp_path, monkeypatch):
+    """Valid input: a 3-frame walk beside 5-frame ones is scored on its own frames; a walk without
+    ground truth is tracked, listed apart and left out of every recall (no NaN in tracks.jsonl).
+    A rerun into the folder that is stopped while writing never leaves files of two runs."""
+    import json
+    import shutil
+
+    import yaml
+
+    from cf2loc_jax.tracking import evaluate as tev
+
+    root = tmp_path / "seqs"
+    root.mkdir()
+    test = yaml.safe_load((walks / "split.yaml").read_text())["test"]
+    for name in test:
+        shutil.copytree(walks / name, root / name)
+    short, blind = root / "short", root / "blind"
+    shutil.copytree(walks / test[0], short)
+    shutil.copytree(walks / test[0], blind)
+    for f in sorted((short / "imgs").iterdir())[3:]:
+        f.unlink()
+    for name, keep in (("poses_map.txt", 3), ("depth40.txt", 3), ("semantic40.txt", 3)):
+        lines = (short / name).read_text().splitlines(keepends=True)
+        (short / name).write_text("".join(lines[:keep]))
+    odo = (short / "odometry.txt").read_text().splitlines(keepends=True)
+    (short / "odometry.txt").write_text("".join([odo[0]] + odo[1:3]))
+    meta = json.loads((short / "sequence.json").read_text())
+    (short / "sequence.json").write_text(json.dumps({**meta, "frames": 3, "kidnap_frame": None}))
+    for f in ("poses_map.txt", "depth40.txt", "semantic40.txt", "sequence.json"):
+        (blind / f).unlink()
+    (root / "split.yaml").write_text(yaml.safe_dump({"test": [*test, "short", "blind"]}))
+    out = tmp_path / "ev"
+    args = ["--sequences", str(root), "--checkpoint", str(trained_run[0]), "--out", str(out), "--calibrate-on", "",
+            "--methods", "histogram_raymatch_oracle", "--no-progress"]
+    _evaluate(args)
+
+    def reject(c):
+        raise ValueError(f"not JSON: {c}")
+
+    lines = [json.loads(x, parse_constant=reject) for x in (out / "tracks.jsonl").read_text().splitlines()]
+    per_walk = {n: sum(r["sequence"] == n for r in lines) for n in [*test, "short", "blind"]}
+    assert per_walk == {**{n: 5 for n in test}, "short": 3, "blind": 5}
+    assert all(r["true_px"] is None for r in lines if r["sequence"] == "blind")
+    summary = json.loads((out / "summary.json").read_text())
+    s = summary["methods"]["histogram_raymatch_oracle"]
+    assert s["without_truth"] == {"sequences": 1, "names": ["blind"]}
+    scored = s["all"].get("sequences", 0) + s["kidnapped"].get("sequences", 0)
+    assert scored == len(test) + 1  # the blind walk is in no group
+    group = s["all"] if s["all"].get("sequences") else s["kidnapped"]
+    assert [c["n"] for c in group["curve"]["1m"]][-1] < [c["n"] for c in group["curve"]["1m"]][0]  # frames 4-5: no short
+    assert "without ground truth" in (out / "results.md").read_text()
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    # A rerun that fails while computing its outputs leaves the previous evaluation whole ...
+    monkeypatch.setattr(tev, "results_markdown", lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
+    with pytest.raises(SystemExit) as e:
+        _evaluate(args)
+    assert e.value.code == 130
+    assert {p.name: p.read_bytes() for p in out.iterdir() if not p.name.endswith(".part")} == before
+    monkeypatch.undo()
+    # ... and one stopped while renaming has none of the old report beside its new files.
+    real, calls = os.replace, []
+
+    def replace(a, b):
+        if os.path.dirname(b) == str(out) and os.path.basename(b) in tev.OUTPUTS:
+            calls.append(b)
+            if len(calls) == 2:  # after the new tracks.jsonl, before the new figure
+                raise KeyboardInterrupt()
+        real(a, b)
+
+    monkeypatch.setattr(tev.os, "replace", replace)
+    with pytest.raises(SystemExit):
+        _evaluate(args)
+    monkeypatch.undo()
+    left = {p.name for p in out.iterdir() if not p.name.endswith(".part")}
+    assert left == {"tracks.jsonl"} and (out / "tracks.jsonl").read_bytes() != b""

@@ -66,9 +66,14 @@ class Sequence:
     resolution: float  # m/px of the map
     kidnap_frame: int | None  # the frame the camera jumped to, when it did
     house: str  # the house's scene folder name (from sequence.json), "" for a user's sequence
+    symmetric: bool = False  # scene.json: the house has a symmetric twin (reported apart)
 
     def __len__(self) -> int:
         return len(self.frame_ids)
+
+    @property
+    def has_truth(self) -> bool:
+        return bool(np.isfinite(self.true_poses).all())
 
 
 @dataclasses.dataclass
@@ -157,6 +162,32 @@ def meta_problems(meta: dict[str, Any], path: Path, scene: str, frames: int) -> 
     return [Problem(scene, str(path), m) for m in bad]
 
 
+def read_symmetry(path: Path, scene: str) -> tuple[bool, list[Problem]]:
+    """Whether ``scene.json`` (the synthetic world's house record; optional) says the house has a
+    symmetric twin: ``{"symmetry": {"kind": "none" | "rot180" | "mirror" | "repeat", ...}}``."""
+    if not path.is_file():
+        return False, []
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        return False, [Problem(scene, str(path), f"not valid JSON ({type(e).__name__})")]
+    sym = meta.get("symmetry") if isinstance(meta, dict) else None
+    if sym is None:
+        return False, [] if isinstance(meta, dict) else [Problem(scene, str(path), "must be a JSON object")]
+    if not isinstance(sym, dict) or not isinstance(sym.get("kind", "none"), str):
+        return False, [Problem(scene, str(path), 'symmetry must be an object {"kind": "none", "rot180", "mirror" or '
+                               f'"repeat", ...}}, got {sym!r:.60}')]
+    return sym.get("kind", "none") != "none", []
+
+
+def step_problems(odometry: np.ndarray, path: Path, scene: str, extent_m: float) -> list[Problem]:
+    """Odometry steps longer than the floorplan's diagonal ``extent_m`` (no walk inside the map
+    takes them)."""
+    length = np.hypot(odometry[:, 0], odometry[:, 1])
+    return [Problem(scene, str(path), f"step {k} (frame {k} to {k + 1}) moves {length[k]:.4g} m, more than the "
+                    f"floorplan's diagonal ({extent_m:.1f} m)") for k in np.flatnonzero(length > extent_m)]
+
+
 def _scan_without_truth(root: Path, name: str, layout: Layout, resolution: float | None) -> tuple[Scene | None, list[Problem]]:
     """A user's sequence without ground truth: photos and a map (``map.png`` or ``floorplan.json``);
     its poses and depth are NaN."""
@@ -195,6 +226,7 @@ class ScannedSequence:
     scene: Scene
     odometry: np.ndarray
     meta: dict[str, Any]
+    symmetric: bool = False
 
     @property
     def kidnap_frame(self) -> int | None:
@@ -225,9 +257,11 @@ def scan_sequence(root: str | os.PathLike, name: str, layout: Layout,
                                 f"(a sequence of {n} frames needs {max(n - 1, 0)})"))
     if n < 2:
         problems.append(Problem(name, str(d / layout.rgb_dir), f"a sequence needs at least 2 frames, got {n}"))
+    symmetric, sym_problems = read_symmetry(d / "scene.json", name)
+    problems += sym_problems
     if problems:
         return None, problems
-    return ScannedSequence(scene, odometry, meta), []
+    return ScannedSequence(scene, odometry, meta, symmetric), []
 
 
 def scan_sequences(
@@ -264,11 +298,14 @@ def free_space(scene: Scene, gray: np.ndarray) -> np.ndarray:
 def sequence_problems(seq: ScannedSequence, gray: np.ndarray) -> list[Problem]:
     """Frames outside the free space (:func:`free_space`; poses on a wall pixel are
     :func:`~cf2loc_jax.data.layouts.pose_problems`' to report) and straight steps between
-    consecutive frames that cross a wall pixel (except the step into ``kidnap_frame``)."""
+    consecutive frames that cross a wall pixel (except the step into ``kidnap_frame``); with or
+    without the truth, odometry steps longer than the floorplan (:func:`step_problems`)."""
     scene = seq.scene
-    if not scene.pose_lines:  # no ground truth
-        return []
     h, w = gray.shape
+    odometry = step_problems(seq.odometry, Path(scene.dir) / ODOMETRY_FILE, scene.name,
+                             float(np.hypot(h, w)) * scene.resolution)
+    if not scene.pose_lines:  # no ground truth
+        return odometry
     free = free_space(scene, gray)
     pose_path = str(Path(scene.dir) / scene.layout.pose_file)
     found = []
@@ -289,7 +326,7 @@ def sequence_problems(seq: ScannedSequence, gray: np.ndarray) -> list[Problem]:
         if np.any(gray[rows, cols] < WALL_GRAY_BELOW):
             found.append(Problem(scene.name, pose_path, f"the step from frame {k} to frame {k + 1} crosses a wall",
                                  scene.pose_lines[k + 1]))
-    return found
+    return odometry + found
 
 
 # --------------------------------------------------------------------------- the reader
@@ -343,7 +380,7 @@ def open_sequences(
         sequences.append(Sequence(
             name=s.scene.name, scene_index=i, frame_ids=np.arange(start, start + len(s.scene)),
             true_poses=s.scene.poses.copy(), odometry=s.odometry, resolution=s.scene.resolution,
-            kidnap_frame=s.kidnap_frame, house=str(s.meta.get("scene", ""))))
+            kidnap_frame=s.kidnap_frame, house=str(s.meta.get("scene", "")), symmetric=s.symmetric))
         start += len(s.scene)
     return SequenceDataset(frames=frames, sequences=sequences)
 

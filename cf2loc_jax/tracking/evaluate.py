@@ -36,6 +36,8 @@ SUCCESS_MIN_FRAMES = 4  # success: within 1 m + 30 deg over at least the last th
 LABELS = {CF2LOC: "CF²Loc tracking", HIST_LEARNED: "histogram filter, depth head",
           HIST_ORACLE: "histogram filter, true depth40 (oracle)"}
 GROUPS = ("others", "twins", "all", "kidnapped")  # all = others + twins; kidnapped walks apart
+NO_TRUTH = "without_truth"  # walks without ground truth: tracked, listed, not scored
+OUTPUTS = ("tracks.jsonl", "recall_vs_frame.png", "summary.json", "results.md")  # replaced in this order
 
 
 def hits(t: Tracks, which: str = "pose") -> dict[str, np.ndarray]:
@@ -64,46 +66,61 @@ def _with_interval(x: np.ndarray) -> dict[str, Any]:
 
 
 def group_summary(t: Tracks, mask: np.ndarray, threshold: float | None) -> dict[str, Any]:
-    """What one method reaches on the sequences of ``mask``."""
+    """What one method reaches on the sequences of ``mask`` (walks of different lengths: frame
+    ``k``'s recall is over the walks that have a frame ``k``)."""
     if not mask.any():
         return {"sequences": 0}
-    h = {k: v[mask] for k, v in hits(t).items()}
-    n_frames = h["1m"].shape[1]
-    curve = {k: [_with_interval(v[:, f]) for f in range(n_frames)] for k, v in h.items()}
-    conv = converged_at(h["1m_30deg"])
-    ok = (conv >= 0) & (conv <= n_frames - min(SUCCESS_MIN_FRAMES, n_frames))
-    xy, th = metrics.pose_errors(t.pose[mask], t.true[mask], t.resolution[mask, None])
-    after = np.arange(n_frames)[None, :] >= np.where(ok, conv, n_frames)[:, None]
-    warm = t.frame_ms[mask][:, 1:]
+    lengths = np.asarray(t.lengths)[mask]
+    n_frames = int(lengths.max())
+    valid = t.valid[mask][:, :n_frames]
+    h = {k: v[mask][:, :n_frames] for k, v in hits(t).items()}
+    curve = {k: [_with_interval(v[valid[:, f], f]) for f in range(n_frames)] for k, v in h.items()}
+    # Padding after a walk's end counts as a hit, so "to the end" is each walk's own end; a walk that
+    # only "converges" on its padding (conv == its length) did not.
+    conv = converged_at(h["1m_30deg"] | ~valid)
+    ok = (conv >= 0) & (conv <= lengths - np.minimum(SUCCESS_MIN_FRAMES, lengths))
+    xy, th = metrics.pose_errors(t.pose[mask][:, :n_frames], t.true[mask][:, :n_frames],
+                                 t.resolution[mask, None])
+    after = (np.arange(n_frames)[None, :] >= np.where(ok, conv, n_frames)[:, None]) & valid
+    ms = t.frame_ms[mask][:, :n_frames]
+    warm = ms[:, 1:][valid[:, 1:]]
     out = {
         "sequences": int(mask.sum()), "frames": n_frames, "curve": curve,
         "success": _with_interval(ok),
         "frames_to_converge_median": float(np.median(conv[ok] + 1)) if ok.any() else None,
         "error_after_convergence": ({"median_xy_m": float(np.median(xy[after])), "median_theta_deg": float(np.median(th[after]))}
                                     if after.any() else None),
-        "latency_ms": {"first_frame_median": float(np.median(t.frame_ms[mask][:, 0])),
+        "latency_ms": {"first_frame_median": float(np.median(ms[:, 0])),
                        "per_frame_median": float(np.median(warm)) if warm.size else None},
     }
+    if int(lengths.min()) != n_frames:
+        out["frames_min"] = int(lengths.min())
     if threshold is not None:
-        confident = t.confidence[mask] >= threshold
-        good = h["1m_30deg"]
+        confident = (t.confidence[mask][:, :n_frames] >= threshold)[valid]
+        good = h["1m_30deg"][valid]
         out["confident"] = {"threshold": threshold, "share_of_frames": _pct(confident),
                             "precision": _pct(good[confident]) if confident.any() else None}
     kid = t.kidnap[mask]
     if (kid >= 0).any():
-        rec = [converged_at(h["1m_30deg"][i:i + 1], int(kid[i]))[0] for i in np.flatnonzero(kid >= 0)]
-        rec = np.array(rec)
-        back = rec >= 0
+        rec = np.array([converged_at((h["1m_30deg"] | ~valid)[i:i + 1], int(kid[i]))[0]
+                        for i in np.flatnonzero(kid >= 0)])
+        back = (rec >= 0) & (rec < lengths[kid >= 0])
         out["kidnapped"] = {"sequences": int((kid >= 0).sum()), "recovered": _with_interval(back),
                             "frames_to_recover_median": float(np.median(rec[back] - kid[kid >= 0][back])) if back.any() else None}
     return out
 
 
+def _scored(t: Tracks) -> np.ndarray:
+    """``[S, F]``: the frames that are scored (a walk's own frames, walks with ground truth)."""
+    return t.valid & t.has_truth[:, None]
+
+
 def fit_threshold(t: Tracks) -> float | None:
     """The smallest confidence at which the frames at or above it are within 1 m + 30 deg for at
     least :data:`CONFIDENT_PRECISION` of them (``None`` when no threshold gets there)."""
-    conf = t.confidence.reshape(-1)
-    good = hits(t)["1m_30deg"].reshape(-1)
+    scored = _scored(t)
+    conf = t.confidence[scored]
+    good = hits(t)["1m_30deg"][scored]
     order = np.argsort(-conf, kind="stable")
     prec = np.cumsum(good[order]) / np.arange(1, len(order) + 1)
     ok = np.flatnonzero(prec >= CONFIDENT_PRECISION)
@@ -112,8 +129,9 @@ def fit_threshold(t: Tracks) -> float | None:
 
 def calibration_table(t: Tracks, bins: int = 5) -> list[dict[str, Any]]:
     """Share of frames within 1 m + 30 deg per confidence bin."""
-    conf = t.confidence.reshape(-1)
-    good = hits(t)["1m_30deg"].reshape(-1)
+    scored = _scored(t)
+    conf = t.confidence[scored]
+    good = hits(t)["1m_30deg"][scored]
     edges = np.linspace(0.0, 1.0, bins + 1)
     rows = []
     for lo, hi in zip(edges[:-1], edges[1:]):
@@ -126,12 +144,16 @@ def summarize(tracks: dict[str, Tracks], thresholds: dict[str, float | None]) ->
     """Per method: :func:`group_summary` of every group, the confidence calibration table."""
     out: dict[str, Any] = {}
     for m, t in tracks.items():
-        walk = t.kidnap < 0
-        masks = {"all": walk, "others": walk & ~t.symmetric, "twins": walk & t.symmetric, "kidnapped": ~walk}
+        truth = t.has_truth  # walks without ground truth are tracked, reported apart, never scored
+        walk = (t.kidnap < 0) & truth
+        masks = {"all": walk, "others": walk & ~t.symmetric, "twins": walk & t.symmetric,
+                 "kidnapped": (t.kidnap >= 0) & truth}
         out[m] = {g: group_summary(t, masks[g], thresholds.get(m)) for g in GROUPS}
+        out[m][NO_TRUTH] = {"sequences": int((~truth).sum()), "names": [n for n, k in zip(t.names, truth) if not k]}
         out[m]["calibration"] = calibration_table(t)
         if m == CF2LOC:  # single-frame reference: the first frame is a cold stage-1 query + refiner
-            out[m]["coarse_curve_1m_30deg"] = [_pct(v) for v in hits(t, "coarse")["1m_30deg"].T]
+            coarse, scored = hits(t, "coarse")["1m_30deg"], _scored(t)
+            out[m]["coarse_curve_1m_30deg"] = [_pct(coarse[scored[:, f], f]) for f in range(coarse.shape[1])]
     return out
 
 
@@ -176,40 +198,64 @@ def results_markdown(summary: dict[str, Any], title: str) -> str:
             lines.append(f"- {LABELS.get(m, m)}: {last['0.5m']:.1f} / {last['1m']:.1f} / {last['1m_30deg']:.1f} %; "
                          f"after convergence {err_s}{conf_s}{kid_s}")
         lines.append("")
+    apart = next(iter(summary.values())).get(NO_TRUTH, {})
+    if apart.get("sequences"):
+        names = ", ".join(apart["names"][:10]) + (", ..." if len(apart["names"]) > 10 else "")
+        lines += [f"{apart['sequences']} walk(s) without ground truth were tracked (tracks.jsonl) and not scored: "
+                  f"{names}", ""]
     return "\n".join(lines)
 
 
+def _num(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None  # JSON has no NaN
+
+
 def write_outputs(out_dir: str, tracks: dict[str, Tracks], summary: dict[str, Any], title: str) -> None:
+    """Every output is written beside its final name first (``NAME.part``); then the previous
+    run's outputs are removed and the new ones renamed into place (:data:`OUTPUTS`' order). A run
+    stopped while computing leaves the folder's previous evaluation whole, one stopped while
+    renaming only some of its own files: never files of two runs."""
     os.makedirs(out_dir, exist_ok=True)
+    part = {name: os.path.join(out_dir, name + ".part") for name in OUTPUTS}
     first = next(iter(tracks.values()))
     series = []
     per_method = summary["methods"]
     for m, t in tracks.items():
-        g = per_method[m]["others" if per_method[m]["others"].get("sequences") else "all"]["curve"]["1m_30deg"]
+        group = next((per_method[m][g] for g in ("others", "all", "kidnapped") if per_method[m][g].get("sequences")),
+                     None)
+        if group is None:  # no walk with ground truth: nothing to draw
+            continue
+        g = group["curve"]["1m_30deg"]
         x = np.arange(1, len(g) + 1)
         series.append(plots.Series(LABELS.get(m, m), x, [c["percent"] for c in g], [c["lo"] for c in g],
                                    [c["hi"] for c in g], "o-"))
-    group = "sequences without a symmetric twin" if (~first.symmetric).any() and first.symmetric.any() else "all sequences"
-    plots.line_chart(os.path.join(out_dir, "recall_vs_frame.png"), series, title=f"{title}: {group}",
-                     x_label="frame", y_label="within 1 m + 30° (%)", y_limits=(0, 100), legend_loc="upper left")
-    tmp = os.path.join(out_dir, "tracks.jsonl.tmp")
-    with open(tmp, "w") as f:
+    scored = first.has_truth & (first.kidnap < 0)
+    group = ("sequences without a symmetric twin" if (~first.symmetric[scored]).any() and first.symmetric[scored].any()
+             else "all sequences")
+    if series:
+        plots.line_chart(part["recall_vs_frame.png"], series, title=f"{title}: {group}",
+                         x_label="frame", y_label="within 1 m + 30° (%)", y_limits=(0, 100), legend_loc="upper left")
+    with open(part["tracks.jsonl"], "w") as f:
         for m, t in tracks.items():
             for i, name in enumerate(t.names):
                 res = float(t.resolution[i])
-                for k in range(t.pose.shape[1]):
+                for k in range(int(t.lengths[i])):
                     f.write(json.dumps({
-                        "method": m, "sequence": name, "frame": k, "pose_px": [float(v) for v in t.pose[i, k]],
-                        "coarse_px": [float(v) for v in t.coarse[i, k]], "true_px": [float(v) for v in t.true[i, k]],
-                        "resolution": res, "confidence": float(t.confidence[i, k]), "num_modes": int(t.num_modes[i, k]),
+                        "method": m, "sequence": name, "frame": k, "pose_px": [_num(v) for v in t.pose[i, k]],
+                        "coarse_px": [_num(v) for v in t.coarse[i, k]],
+                        "true_px": [float(v) for v in t.true[i, k]] if np.isfinite(t.true[i, k]).all() else None,
+                        "resolution": res, "confidence": _num(t.confidence[i, k]), "num_modes": int(t.num_modes[i, k]),
                         "frame_ms": float(t.frame_ms[i, k])}) + "\n")
-    os.replace(tmp, os.path.join(out_dir, "tracks.jsonl"))
-    with open(os.path.join(out_dir, "summary.json.tmp"), "w") as f:
+    with open(part["summary.json"], "w") as f:
         json.dump(summary, f, indent=1, sort_keys=True)
-    os.replace(os.path.join(out_dir, "summary.json.tmp"), os.path.join(out_dir, "summary.json"))
-    with open(os.path.join(out_dir, "results.md.tmp"), "w") as f:
+    with open(part["results.md"], "w") as f:
         f.write(results_markdown(per_method, title))
-    os.replace(os.path.join(out_dir, "results.md.tmp"), os.path.join(out_dir, "results.md"))
+    for name in OUTPUTS[::-1]:  # the previous run's files go first (its report first): never beside new ones
+        if os.path.exists(os.path.join(out_dir, name)):
+            os.remove(os.path.join(out_dir, name))
+    for name in OUTPUTS:
+        if os.path.exists(part[name]):
+            os.replace(part[name], os.path.join(out_dir, name))
 
 
 def tracker_configs(overrides: tuple[str, ...] = ()) -> tuple[particle.TrackerConfig, histogram.HistogramConfig]:
@@ -228,19 +274,37 @@ def tracker_configs(overrides: tuple[str, ...] = ()) -> tuple[particle.TrackerCo
         raise InputError(str(e)) from None
 
 
+def check_arguments(methods: tuple[str, ...], batch_size: int, split: str, calibrate_on: str | None,
+                    raymatch_cache: str | None) -> None:
+    """The flags of ``evaluate --sequences``, before any work (one line each)."""
+    if not methods:
+        raise InputError(f"--methods names no method; give a comma list of {', '.join(METHODS)}")
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise InputError(f"--methods: unknown method(s) {', '.join(unknown)}; expected some of {', '.join(METHODS)}")
+    validate.at_least(batch_size, 1, "--batch-size")
+    if calibrate_on and calibrate_on == split:
+        raise InputError(f"--calibrate-on {calibrate_on} is the split being scored: the confidence threshold would be "
+                         "fitted on the walks it then scores; calibrate on another split (val) or none ('')")
+    if raymatch_cache:
+        validate.output_dir(raymatch_cache, "--raymatch-cache")
+
+
 def evaluate_sequences(checkpoint: str, root: str, split: str, out_dir: str, methods: tuple[str, ...] = METHODS,
                        calibrate_on: str | None = "val", overrides: tuple[str, ...] = (), batch_size: int = 16,
                        seed: int = 0, raymatch_cache: str | None = None, progress: bool = True) -> dict[str, Any]:
     """Track ``root``'s ``split`` sequences with each method and write the report to ``out_dir``;
     ``overrides`` are ``--config.tracking.x=y`` / ``--config.histogram.x=y``."""
+    check_arguments(methods, batch_size, split, calibrate_on, raymatch_cache)
     cfg, hcfg = tracker_configs(overrides)
+    scored = open_sequences(root, split)  # every split is read before any work
+    calibration = open_sequences(root, calibrate_on) if calibrate_on else None
     run = load_run(checkpoint)
     thresholds: dict[str, float | None] = {}
-    if calibrate_on:
-        cal = run_sequences(open_sequences(root, calibrate_on), run, methods, cfg, hcfg, batch_size, seed + 1,
-                            raymatch_cache, progress)
+    if calibration is not None:
+        cal = run_sequences(calibration, run, methods, cfg, hcfg, batch_size, seed + 1, raymatch_cache, progress)
         thresholds = {m: fit_threshold(t) for m, t in cal.items()}
-    tracks = run_sequences(open_sequences(root, split), run, methods, cfg, hcfg, batch_size, seed, raymatch_cache, progress)
+    tracks = run_sequences(scored, run, methods, cfg, hcfg, batch_size, seed, raymatch_cache, progress)
     summary = {"methods": summarize(tracks, thresholds),
                "settings": {"tracking": dataclasses.asdict(cfg), "histogram": dataclasses.asdict(hcfg),
                             "checkpoint": checkpoint, "root": root, "split": split, "calibrated_on": calibrate_on,
@@ -268,7 +332,8 @@ def build_parser() -> ArgumentParser:
 @cli
 def main(argv: list[str] | None = None) -> None:
     args, overrides = build_parser().parse_with_overrides(argv)
-    methods = tuple(m for m in args.methods.split(",") if m)
+    methods = tuple(dict.fromkeys(m.strip() for m in args.methods.split(",") if m.strip()))
+    check_arguments(methods, args.batch_size, args.split, args.calibrate_on or None, args.raymatch_cache)
     validate.output_dir(args.out, "--out")
     summary = evaluate_sequences(args.checkpoint, args.sequences, args.split, args.out, methods,
                                  args.calibrate_on or None, tuple(overrides), args.batch_size, args.seed,

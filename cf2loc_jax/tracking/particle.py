@@ -88,6 +88,25 @@ class TrackerConfig:
             raise ValueError("tracking.num_particles and num_proposals must be at least 1")
         if not 0.0 <= self.fresh_fraction <= 1.0 or not 0.0 < self.proposal_share < 1.0:
             raise ValueError("tracking.fresh_fraction must be in [0, 1] and proposal_share in (0, 1)")
+        for name, low in (("num_particles", 1), ("num_proposals", 1), ("init_uniform", 0), ("warm_start_step", 0),
+                          ("max_modes", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"tracking.{name} must be an integer >= {low}, got {v!r}")
+        for name in ("raymatch_weight", "temperature", "sigma_m", "sigma_deg", "confidence_radius_m",
+                     "confidence_radius_deg", "xy_rel", "xy_abs_m", "theta_rel", "theta_abs_deg", "kde_floor",
+                     "resample_ess", "mode_share"):
+            v = getattr(self, name)
+            positive = name not in ("xy_rel", "xy_abs_m", "theta_rel", "theta_abs_deg", "resample_ess")
+            if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                    or (v <= 0 if positive else v < 0)):
+                raise ValueError(f"tracking.{name} must be a finite number {'> 0' if positive else '>= 0'}, got {v!r}")
+        if self.resample_ess > 1 or self.mode_share > 1:
+            raise ValueError("tracking.resample_ess and mode_share are shares: at most 1")
+        steps = self.elbo_timesteps
+        if (not isinstance(steps, tuple) or not steps
+                or not all(isinstance(t, int) and not isinstance(t, bool) and t >= 0 for t in steps)):
+            raise ValueError(f"tracking.elbo_timesteps must be a non-empty list of diffusion steps >= 0, got {steps!r}")
 
     @property
     def num_fresh(self) -> int:

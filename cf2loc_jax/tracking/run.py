@@ -6,9 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
-import os
 import time
 from typing import Iterator
 
@@ -50,6 +48,21 @@ class Tracks:
     kidnap: np.ndarray  # [S]: the jump frame, -1 for none
     symmetric: np.ndarray  # [S] bool: the house is a symmetric twin (scene.json symmetry)
     particles: np.ndarray | None = None  # [S, F, N, 3]: CF2Loc's particles after each frame (keep_particles)
+    lengths: np.ndarray | None = None  # [S]: each walk's frames (F = the longest; later frames are padding)
+
+    def __post_init__(self):
+        if self.lengths is None:
+            self.lengths = np.full(len(self.names), self.pose.shape[1], np.int64)
+
+    @property
+    def valid(self) -> np.ndarray:
+        """``[S, F]``: the frame is one of the walk's (not padding of a shorter walk)."""
+        return np.arange(self.pose.shape[1])[None, :] < np.asarray(self.lengths)[:, None]
+
+    @property
+    def has_truth(self) -> np.ndarray:
+        """``[S]``: every frame of the walk has a true pose (the others are not scored)."""
+        return np.all(np.isfinite(self.true).all(-1) | ~self.valid, axis=1)
 
 
 def free_space(gray: np.ndarray, scene_dir: str, resolution: float) -> np.ndarray:
@@ -71,14 +84,6 @@ def free_space(gray: np.ndarray, scene_dir: str, resolution: float) -> np.ndarra
         if flood[r, c] == 1:
             cv2.floodFill(flood, mask, (c, r), 2)
     return flood == 1
-
-
-def _symmetric(scene_dir: str) -> bool:
-    path = os.path.join(scene_dir, "scene.json")
-    if not os.path.isfile(path):
-        return False
-    with open(path) as f:
-        return (json.load(f).get("symmetry") or {}).get("kind", "none") != "none"
 
 
 def pad_stack(arrays: list[np.ndarray], fill) -> np.ndarray:
@@ -216,8 +221,11 @@ def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...],
                 rec["frame_ms"][chunk, k] = ms / len(cs)
             bar.update(len(cs))
     bar.close()
-    true = np.stack([s.true_poses for s in seqs])
+    true = np.full((*shape, 3), np.nan)  # walks of different lengths: NaN after a walk's last frame
+    for i, s in enumerate(seqs):
+        true[i, :len(s.frame_ids)] = s.true_poses
     common = dict(names=[s.name for s in seqs], true=true, resolution=np.array([s.resolution for s in seqs]),
                   kidnap=np.array([-1 if s.kidnap_frame is None else s.kidnap_frame for s in seqs]),
-                  symmetric=np.array([_symmetric(ds.frames.scenes[s.scene_index].dir) for s in seqs]))
+                  symmetric=np.array([s.symmetric for s in seqs], bool),
+                  lengths=np.array([len(s.frame_ids) for s in seqs], np.int64))
     return {m: Tracks(**common, **out[m]) for m in methods}

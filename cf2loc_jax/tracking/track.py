@@ -20,7 +20,7 @@ from PIL import Image
 
 from cf2loc_jax.core import validate
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
-from cf2loc_jax.data.sequences import open_sequences
+from cf2loc_jax.data.sequences import is_sequence_folder, open_sequences
 from cf2loc_jax.evaluation import metrics, viz
 from cf2loc_jax.localization.inference import load_run
 from cf2loc_jax.tracking.evaluate import tracker_configs
@@ -28,6 +28,7 @@ from cf2loc_jax.tracking.run import CF2LOC, Tracks, run_sequences
 
 GIF_FRAME_MS = 500
 PICTURE_SIDE_PX = 700  # default longest side of the pictures (the floorplan part)
+MIN_PICTURE_PX, MAX_PICTURE_PX = 64, 2048  # a 16-frame GIF of 2048 px is ~0.3 GB of pictures in memory
 TRUE_COLOR, EST_COLOR = viz.TRUE, viz.PRED
 
 
@@ -101,33 +102,49 @@ def read_threshold(path: str | None) -> float | None:
             value = json.load(f)["settings"]["thresholds"][CF2LOC]  # evaluate --sequences writes it
     except (OSError, ValueError, KeyError, TypeError):
         raise InputError("not an evaluate --sequences summary.json with a CF2Loc threshold", path) from None
-    return None if value is None else float(value)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        # (NaN fails the range too) a confidence is a share of the particles' weight
+        raise InputError(f"the CF2Loc threshold must be null or a confidence in [0, 1], got {value!r:.40}", path)
+    return float(value)
 
 
 def track_folder(checkpoint: str, seq_dir: str, out_dir: str, overrides: tuple[str, ...] = (), seed: int = 0,
                  calibration: str | None = None, progress: bool = True,
                  side_px: int = PICTURE_SIDE_PX) -> list[dict[str, Any]]:
     """Track the walk in ``seq_dir`` and write the pose records and pictures to ``out_dir``."""
+    validate.at_least(side_px, MIN_PICTURE_PX, "--picture-px")
+    if side_px > MAX_PICTURE_PX:
+        raise InputError(f"--picture-px must be at most {MAX_PICTURE_PX}, got {side_px}")
     threshold = read_threshold(calibration)
     cfg, hcfg = tracker_configs(overrides)
+    if not is_sequence_folder(seq_dir):
+        raise InputError("not a walk folder (no odometry.txt); give one walk, e.g. ROOT/<walk> of a sequence root "
+                         "(evaluate --sequences ROOT scores a whole split)", seq_dir)
     ds = open_sequences(seq_dir)
     run = load_run(checkpoint)
     t = run_sequences(ds, run, (CF2LOC,), cfg, hcfg, batch_size=1, seed=seed, progress=progress,
                       keep_particles=True)[CF2LOC]
-    has_truth = bool(np.isfinite(t.true).all())
-    os.makedirs(out_dir, exist_ok=True)
+    has_truth = bool(t.has_truth[0])
     recs = records(t, threshold, has_truth)
+    scene = ds.sequences[0].scene_index
+    map_img = ds.frames.maps(scene, "file")
+    photos = [ds.frames.read_image(int(i)) for i in ds.sequences[0].frame_ids]
+    try:  # every output is made before any is written: a failure leaves the folder as it was
+        trajectory = trajectory_picture(map_img, float(t.resolution[0]), t.pose[0], t.true[0] if has_truth else None,
+                                        side_px)
+        frames = animation_frames(map_img, photos, t, side_px)
+    except (cv2.error, MemoryError) as e:
+        raise InputError(f"--picture-px {side_px}: could not draw the pictures ({str(e).strip().splitlines()[-1][:100]})"
+                         "; give a smaller --picture-px", out_dir) from None
+    os.makedirs(out_dir, exist_ok=True)
     tmp = os.path.join(out_dir, "poses.jsonl.tmp")
     with open(tmp, "w") as f:
         f.writelines(json.dumps(r) + "\n" for r in recs)
+    viz.write_png(os.path.join(out_dir, "trajectory.png"), trajectory)
+    write_gif(os.path.join(out_dir, "particles.gif"), frames)
     os.replace(tmp, os.path.join(out_dir, "poses.jsonl"))
-    scene = ds.sequences[0].scene_index
-    map_img = ds.frames.maps(scene, "file")
-    viz.write_png(os.path.join(out_dir, "trajectory.png"),
-                  trajectory_picture(map_img, float(t.resolution[0]), t.pose[0], t.true[0] if has_truth else None,
-                                     side_px))
-    photos = [ds.frames.read_image(int(i)) for i in ds.sequences[0].frame_ids]
-    write_gif(os.path.join(out_dir, "particles.gif"), animation_frames(map_img, photos, t, side_px))
     return recs
 
 
@@ -149,7 +166,9 @@ def main(argv: list[str] | None = None) -> None:
     args, overrides = build_parser().parse_with_overrides(argv)
     out = args.out or os.path.join(args.sequence, "track")
     validate.output_dir(out, "--out")
-    validate.at_least(args.picture_px, 64, "--picture-px")
+    validate.at_least(args.picture_px, MIN_PICTURE_PX, "--picture-px")
+    if args.picture_px > MAX_PICTURE_PX:
+        raise InputError(f"--picture-px must be at most {MAX_PICTURE_PX}, got {args.picture_px}")
     recs = track_folder(args.checkpoint, args.sequence, out, tuple(overrides), args.seed, args.calibration,
                         not args.no_progress, args.picture_px)
     last = recs[-1]
