@@ -463,3 +463,24 @@ def test_fix_makes_literal_real_plans_valid_and_reports_every_repair(tmp_path, c
         assert all(merged_into.get(b) == a for a, b in pairs), seed
     assert valid_before == 0 and valid_after >= 57 and valid_after + refused == realplans.CORPUS_SIZE
     assert used >= {"cut", "closed", "moved", "trimmed", "snapped", "merged", "dropped door", "dropped room"}
+
+
+@pytest.mark.parametrize("target", ["FOLDER", "/proc/fixed.json", "UNDER_FILE"])
+def test_cli_fix_out_that_cannot_be_written_is_one_line(tmp_path, capsys, target):
+    """--out a folder, under /proc or under a file: one line naming --out, exit 2, the plan untouched."""
+    from cf2loc_jax.floorplan import cli
+
+    if target == "/proc/fixed.json" and not os.path.isdir("/proc"):
+        pytest.skip("no /proc")
+    path = tmp_path / "p.json"
+    plan().to_json(path)
+    before = path.read_bytes()
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "a_file").write_text("x")
+    out = {"FOLDER": str(tmp_path / "folder"), "UNDER_FILE": str(tmp_path / "a_file" / "f.json")}.get(target, target)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        cli.main(["check", str(path), "--fix", "--out", out])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "--out" in err[0] and "Traceback" not in err[0], err
+    assert path.read_bytes() == before and os.path.isdir(tmp_path / "folder")

@@ -9,7 +9,7 @@ import os
 import sys
 from typing import Sequence
 
-from cf2loc_jax.core import errors
+from cf2loc_jax.core import errors, validate
 from cf2loc_jax.floorplan.check import ERROR, CheckConfig, find_problems, repair, rounded
 from cf2loc_jax.floorplan.plan import Floorplan
 
@@ -38,6 +38,8 @@ def check_file(path: str, fix: bool = False, out: str | None = None, cfg: CheckC
         raise errors.InputError("--fix needs --out FIXED.json")
     if out and not fix:
         raise errors.InputError("--out is only written with --fix")
+    if out:
+        validate.output_file(out, "--out")  # a folder, under a file, unwritable (/proc): before any work
     fp = Floorplan.from_json(path, validate=False)
     changes: list[str] = []
     if fix:
@@ -64,7 +66,10 @@ def check_file(path: str, fix: bool = False, out: str | None = None, cfg: CheckC
             os.makedirs(folder, exist_ok=True)
         except OSError as e:
             raise errors.InputError(f"cannot create the folder ({e.strerror})", folder) from None
-        fp.to_json(out)
+        try:
+            fp.to_json(out)
+        except OSError as e:
+            raise errors.InputError(f"--out: cannot write the repaired plan ({e.strerror or e})", out) from None
         print(f"{path}: valid{warn}; wrote {out} ({len(changes)} change{'s' * (len(changes) != 1)})")
     else:
         print(f"{path}: valid{warn}")

@@ -18,7 +18,8 @@ A walk is what a person carrying a phone (or a robot) records on the way through
    sinusoids of the distance walked). Every straight step between two frames keeps
    ``min_step_clearance_m`` from walls and furniture; a walk that would not is drawn again.
 4. **Kidnapping.** A kidnapped walk jumps, at a frame drawn in ``kidnap_window`` (a share of the
-   frames), to a random allowed pose in another room and walks on from there. The odometry of
+   frames), to a random allowed pose in another room (a one-room house: at least
+   ``KIDNAP_MIN_DISTANCE_M`` away in its room) and walks on from there. The odometry of
    that step is the normal step the walker would have taken (:attr:`Walk.believed`).
 5. **Odometry** (:class:`OdometryNoise`): the relative pose of frame ``k + 1`` in frame ``k``'s
    local frame (:func:`cf2loc_jax.core.geometry.relative`) in metres, with independent Gaussian

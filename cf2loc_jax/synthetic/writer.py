@@ -342,6 +342,32 @@ def check_out(out: str, overwrite: bool) -> None:
     validate.output_dir(out, "--out", must_be_empty=True, overwrite=overwrite, replaceable=is_generated_dataset)
 
 
+def _tmp_prefix(out: str) -> str:
+    return f".{os.path.basename(os.path.abspath(out))}.tmp-"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # exists, another user's
+        return True
+    return True
+
+
+def _remove_stale_tmp(out: str) -> None:
+    """The temporary folders of earlier builds of ``out`` that were killed (``.OUT.tmp-PID-*`` of a
+    process that is gone); a build still running keeps its own."""
+    parent = os.path.dirname(os.path.abspath(out))
+    prefix = _tmp_prefix(out)
+    for name in os.listdir(parent):
+        rest = name[len(prefix):] if name.startswith(prefix) else ""
+        pid = rest.split("-", 1)[0]
+        if pid.isdigit() and "-" in rest and not _pid_alive(int(pid)) and os.path.isdir(os.path.join(parent, name)):
+            shutil.rmtree(os.path.join(parent, name), ignore_errors=True)
+
+
 def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, overwrite: bool = False,
                   progress: bool = True) -> dict:
     """Generate and write a whole dataset; returns a summary dict.
@@ -359,7 +385,8 @@ def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, o
         os.makedirs(parent, exist_ok=True)
     except OSError as e:
         raise InputError(f"cannot create the parent folder ({e.strerror})", parent) from None
-    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(os.path.abspath(out))}.tmp-", dir=parent)
+    _remove_stale_tmp(out)
+    tmp = tempfile.mkdtemp(prefix=f"{_tmp_prefix(out)}{os.getpid()}-", dir=parent)
     try:
         splits = split_scenes(spec.scenes, spec.val_fraction, spec.test_fraction)
         walks = walk_plan(spec, splits)
