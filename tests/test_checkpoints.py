@@ -193,3 +193,21 @@ def test_staged_config_commits_only_after_a_saved_checkpoint(tmp_path):
     store.close()
     assert checkpoints.read_config(run).optim.lr == 0.5
     assert json.loads(open(os.path.join(run, "config.json")).read())["optim"]["lr"] == 0.5
+
+
+def test_reading_a_model_logs_no_absl_metadata_warning(run_template, tmp_path, caplog):
+    """A command that loads a checkpoint prints nothing before its own lines: the restore target
+    of a step's model is read without orbax looking for (and warning about) a step's
+    _CHECKPOINT_METADATA inside the item folder."""
+    import logging
+
+    run = _copy(run_template, tmp_path)
+    store = checkpoints.RunCheckpoints(str(run), read_only=True)
+    try:
+        with caplog.at_level(logging.WARNING):
+            step, variables, _ = store.restore_model("best")
+    finally:
+        store.close()
+    assert step == 4 and np.asarray(variables["params"]["w"]).shape == (3, 4)
+    noisy = [r.getMessage() for r in caplog.records if "does not exist" in r.getMessage()]
+    assert not noisy, noisy

@@ -38,6 +38,7 @@ from typing import Any, Callable
 import jax
 import ml_collections
 import orbax.checkpoint as ocp
+from etils import epath
 
 from cf2loc_jax.core import configlib
 from cf2loc_jax.core.errors import InputError
@@ -231,7 +232,13 @@ def local_target(item_dir: str | os.PathLike) -> Any:
     whole on this process's first device, whatever mesh saved it (a run trained on several
     devices or processes, read by one process)."""
     here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-    tree = ocp.StandardCheckpointer().metadata(os.path.abspath(os.fspath(item_dir))).item_metadata
+    # The item's own handler: a Checkpointer would first look for a step's _CHECKPOINT_METADATA
+    # inside the item folder, where there is none, and log an absl warning before every message.
+    handler = ocp.StandardCheckpointHandler()
+    try:
+        tree = handler.metadata(epath.Path(os.path.abspath(os.fspath(item_dir))))
+    finally:
+        handler.close()
     return jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=here), tree)
 
 
