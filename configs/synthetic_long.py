@@ -1,7 +1,7 @@
 """The embedded default's stage 1 given about an hour of this 2-core CPU instead of ~6 minutes:
 how recall grows with the training budget (docs/long_run.md).
 
-Same model and recipe as configs/synthetic.py, trained 6x longer (12,000 steps) on a 5x larger
+Same model and recipe as configs/synthetic_cnn.py, trained 6x longer (12,000 steps) on a 5x larger
 world (1,200 houses, 7,200 training photos, so that the longer run sees new photos rather than
 repeating 1,800), validated on 480 photos every 2,000 steps. Resumes: it may span sittings.
 
@@ -17,7 +17,7 @@ from cf2loc_jax.core import configlib
 
 
 def get_config():
-    c = configlib.load_file(os.path.join(os.path.dirname(__file__), "synthetic.py"))
+    c = configlib.load_file(os.path.join(os.path.dirname(__file__), "synthetic_cnn.py"))
     c.dataset.root = "runs/long/data"
     c.train.max_steps = 12000
     c.train.epochs = 1000  # the step budget ends the run

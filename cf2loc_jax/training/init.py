@@ -22,8 +22,26 @@ from cf2loc_jax.models.stage1 import Stage1Model
 INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
+def pretrained_backbone(config: ml_collections.ConfigDict) -> dict | None:
+    """The image backbone's params the config names (``model.dav2_checkpoint``: DA-V2's ``.pth``;
+    ``model.vit_weights``: the DINOv2 ONNX file), or None for a random / trained-from-scratch one."""
+    dav2, onnx_file = config.model.dav2_checkpoint, config.model.get("vit_weights", "")
+    if dav2 and onnx_file:
+        raise InputError("model.dav2_checkpoint and model.vit_weights both name backbone weights: keep one")
+    vit = experiment.model_config(config).vit
+    if dav2:
+        from cf2loc_jax.weights import keys, torch_checkpoint
+
+        return keys.convert_dav2(torch_checkpoint.flat_state_dict(torch_checkpoint.load(dav2), dav2), vit)
+    if onnx_file:
+        from cf2loc_jax.weights import dinov2_onnx
+
+        return dinov2_onnx.load(onnx_file, vit)
+    return None
+
+
 def init_variables(model: Stage1Model, config: ml_collections.ConfigDict, key: jax.Array) -> dict:
-    """Random initial ``{'params', 'batch_stats'}``, with DA-V2 backbone weights if configured."""
+    """Random initial ``{'params', 'batch_stats'}``, with pretrained backbone weights if configured."""
     b = experiment.example_batch(config, 1)
     state = jnp.zeros((1, 1, diffusion.STATE_DIM))
     t = jnp.zeros((1, 1), jnp.int32)
@@ -31,13 +49,11 @@ def init_variables(model: Stage1Model, config: ml_collections.ConfigDict, key: j
     init = jax.jit(functools.partial(model.init, train=False)).lower(*args).compile(INIT_COMPILER_OPTIONS)
     variables = init(*args)
     variables = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}  # no intermediates
-    if config.model.dav2_checkpoint:
-        from cf2loc_jax.weights import keys as weights, torch_checkpoint
+    backbone = pretrained_backbone(config)
+    if backbone is not None:
+        from cf2loc_jax.weights import keys
 
-        path = config.model.dav2_checkpoint
-        state_dict = torch_checkpoint.flat_state_dict(torch_checkpoint.load(path), path)
-        backbone = weights.convert_dav2(state_dict, experiment.model_config(config).vit)
-        variables["params"] = weights.with_backbone(variables["params"], backbone)
+        variables["params"] = keys.with_backbone(variables["params"], backbone)
     return variables
 
 

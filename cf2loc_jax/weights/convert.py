@@ -562,7 +562,8 @@ def convert_refiner_checkpoint(path: str, state_dict: Mapping, cfg: Mapping | No
     config.model.own_image_branch = own
     if own:
         config.model.image = stage1_config.model.copy_and_resolve_references()
-        del config.model.image["dav2_checkpoint"]
+        for f in experiment.WEIGHT_FIELDS:
+            del config.model.image[f]
     config.data.refiner_max_delta_m = rcfg.max_delta_m
     config.data.refiner_max_delta_deg = rcfg.max_delta_deg
     config.data.refiner_score_sigma_m = float(cfg.get("refiner_score_sigma_m", 0.5))
