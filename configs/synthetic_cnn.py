@@ -1,4 +1,5 @@
-"""The embedded default: CPU-sized stage 1 on the synthetic world (what bin/quickstart trains).
+"""The CNN variant of the embedded default: CPU-sized stage 1 on the synthetic world, the photo branch a
+small CNN trained from scratch (bin/quickstart's default until 2026-12-24; now configs/synthetic_vit.py).
 
 Same architecture family as the official model, scaled to a 2-core CPU and a quickstart within 20 minutes
 (1500 steps: ~9 min on the slower of our 2-core machines, an AMD EPYC; ~4.5 min on the Intel Xeon).

@@ -335,3 +335,17 @@ def test_frozen_vit_gets_no_gradient_but_the_cnn_does():
         grads = jax.jit(jax.grad(loss))(variables["params"])
         g_backbone = max(float(jnp.abs(g).max()) for g in jax.tree.leaves(grads["backbone"]))
         assert (g_backbone == 0) == frozen
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 16])
+def test_query_chunked_vit_attention_gives_the_same_tokens(chunk):
+    from cf2loc_jax.models.encoders.vit import DinoViT
+
+    cfg = ViTConfig(embed_dim=24, depth=2, num_heads=2)
+    image = jax.random.normal(jax.random.key(0), (2, 42, 56, 3))  # 3 x 4 patches + the class token: 13 rows
+    params = DinoViT(cfg).init(jax.random.key(1), image)
+    whole = DinoViT(cfg).apply(params, image)
+    chunked = DinoViT(ViTConfig(embed_dim=24, depth=2, num_heads=2, attention_query_chunk=chunk)).apply(params, image)
+    np.testing.assert_allclose(np.asarray(chunked), np.asarray(whole), atol=2e-5, rtol=0)
+    with pytest.raises(ValueError, match="attention_query_chunk"):
+        ViTConfig(attention_query_chunk=-1)

@@ -18,7 +18,7 @@ the cache) and ``warm`` (the same command again, reading the cache). Each run re
 
 ``import_s``: ``python -c "import cf2loc_jax.localize"`` (the floor under both).
 
-Sizes: ``synthetic`` (``configs/synthetic.py`` + ``synthetic_refiner.py``: CNN, 60x112 photo,
+Sizes: ``synthetic`` (``configs/synthetic_cnn.py`` + ``synthetic_refiner.py``: CNN, 60x112 photo,
 64x64 map, 96 px crops; what ``bin/quickstart`` trains; the photo file is 120x224) and, without
 ``--quick``, ``official`` (the S3D defaults: random ViT-S at 364x644, 256x256 map, 256 px
 crops; the photo file is 360x640). The floorplan file is 512x512 px at 0.02 m/px (a walled
@@ -159,7 +159,7 @@ def run(quick: bool = False) -> dict:
     return {
         "area": "compile",
         "results": results,
-        "context": {"synthetic": "configs/synthetic.py + synthetic_refiner.py, photo file 120x224",
+        "context": {"synthetic": "configs/synthetic_cnn.py + synthetic_refiner.py, photo file 120x224",
                     "official": "S3D defaults, random ViT-S, photo file 360x640" if not quick else None,
                     "floorplan": f"{MAP_PX}x{MAP_PX} px at {RESOLUTION} m/px", "cpus": bench1._cpus(),
                     "wall_s": round(time.perf_counter() - t0, 1)},

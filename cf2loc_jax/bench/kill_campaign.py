@@ -40,7 +40,7 @@ TIMING_KEYS = ("steps_per_sec",)  # differ between any two runs
 START_TIMEOUT_S = 900
 MAX_DELAY_S = 1.5  # random kill moments are drawn up to this far into (or after the start of) a phase
 CAMPAIGN_STEPS, CAMPAIGN_EVAL_EVERY, CAMPAIGN_CKPT_EVERY = 16, 5, 3
-# configs/synthetic.py at test size (a few seconds per start once compiled).
+# configs/synthetic_cnn.py at test size (a few seconds per start once compiled).
 CAMPAIGN_OVERRIDES = (
     "data.image_size=[32, 48]", "data.floorplan_size=[32, 32]", "data.batch_size=4", "model.cnn_channels=[8, 16]",
     "model.feature_dim=32", "model.num_heads=2", "model.map_feature_dim=16", "model.image_token_grid=[2, 6]",
@@ -260,7 +260,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--trials", type=int, default=4)
     p.add_argument("--kills", type=int, default=4, help="kills per trial")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--config", default="configs/synthetic.py")
+    p.add_argument("--config", default="configs/synthetic_cnn.py")
     a = p.parse_args(argv)
     if a.trials < 1 or a.kills < 0:
         p.error("--trials must be >= 1 and --kills >= 0")

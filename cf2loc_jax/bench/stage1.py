@@ -20,7 +20,7 @@ median (and min) wall time of calls that block until the result is ready:
   ``sample_from_context``), ``kde`` (mode pick) and ``end_to_end`` (``stage1_localize``).
   ``compile_s``: lowering + XLA compilation of each piece, cold (no persistent cache).
   ``sampler_steps``: the sampler at 1/5/10/20 steps (20 only without ``--quick``).
-- ``synthetic``: the same at ``configs/synthetic.py`` (CNN backbone, 120x224 photo,
+- ``synthetic``: the same at ``configs/synthetic_cnn.py`` (CNN backbone, 120x224 photo,
   128x128 map).
 - ``official``: when torch and ``$CF2LOC_OFFICIAL`` (a checkout of the official code) are
   available, its ``backbone``, ``map_encoder``, ``sampler`` and ``end_to_end`` at batch 1
@@ -360,7 +360,7 @@ def worker(quick: bool, settings: str = "tuned", only_main: bool = False) -> dic
 
     # ---- synthetic config (ours only: the official code has no CPU-sized model)
     if not only_main:
-        syn = our_pieces(configlib.load(ROOT / "configs" / "synthetic.py"), steps=steps)
+        syn = our_pieces(configlib.load(ROOT / "configs" / "synthetic_cnn.py"), steps=steps)
         fns = dict(syn["pieces"])
         fns.update({f"steps_{k}": c for k, c in syn["steps"].items()})
         times = interleaved(fns, rounds_small, "stage1 synthetic")
@@ -448,7 +448,7 @@ def memory_worker(config_name: str) -> dict:
 
     jax.config.update("jax_enable_compilation_cache", False)
     before = _peak_rss_mb()
-    config = experiment.stage1_base() if config_name == "official_size" else configlib.load(ROOT / "configs" / "synthetic.py")
+    config = experiment.stage1_base() if config_name == "official_size" else configlib.load(ROOT / "configs" / "synthetic_cnn.py")
     ours = our_pieces(config, only_end_to_end=True)
     e2e = ours["pieces"]["end_to_end"]
     for _ in range(2):
@@ -515,7 +515,7 @@ def run(quick: bool = False) -> dict:
         "results": results,
         "context": {
             "official_size": "ViT-S 364x644 (360x640 padded), 256x256 gray map, 64 particles, 10 DDIM steps, top-k KDE",
-            "synthetic": "configs/synthetic.py: CNN backbone, 120x224 photo, 128x128 map",
+            "synthetic": "configs/synthetic_cnn.py: CNN backbone, 120x224 photo, 128x128 map",
             "batch": 1, "dtype": "float32", "weights": "random (the official model's, converted, when measured)",
             "backend": jax.default_backend(), "jax": jax.__version__, "wall_s": round(time.perf_counter() - t0, 1),
         },

@@ -31,7 +31,7 @@ no statistics, so the resident set is what both sides report alike. Workers run 
 another (ours and official alternate by batch size), not interleaved call by call: ratios
 are of medians and carry the machine's drift between workers (load averages in each entry).
 
-``--quick``: ``configs/synthetic.py`` + ``configs/synthetic_refiner.py`` (CNN, 60x112 photo,
+``--quick``: ``configs/synthetic_cnn.py`` + ``configs/synthetic_refiner.py`` (CNN, 60x112 photo,
 64x64 map) at B = 1 and 2; the official side (when available) runs its own architecture on
 those inputs.
 """
@@ -81,13 +81,13 @@ HEADLINE = (
 
 def config_dicts(size: str):
     """``(stage-1 config, refiner config)`` (ConfigDicts) of ``size``: ``official`` (the S3D
-    defaults, random ViT) or ``synthetic`` (``configs/synthetic.py`` and ``synthetic_refiner.py``)."""
+    defaults, random ViT) or ``synthetic`` (``configs/synthetic_cnn.py`` and ``synthetic_refiner.py``)."""
     from cf2loc_jax.core import configlib
     from cf2loc_jax.models import experiment
 
     if size == "official":
         return experiment.stage1_base(), experiment.refiner_base()
-    return (configlib.load(ROOT / "configs" / "synthetic.py"), configlib.load(ROOT / "configs" / "synthetic_refiner.py"))
+    return (configlib.load(ROOT / "configs" / "synthetic_cnn.py"), configlib.load(ROOT / "configs" / "synthetic_refiner.py"))
 
 
 def typed_configs(size: str):
@@ -194,7 +194,7 @@ def run(quick: bool = False) -> dict:
         "results": results,
         "units": {"median_ms": "ms per call of B queries", "queries_per_s": "B / median", "*_mb": "MiB"},
         "context": {
-            "size": "configs/synthetic.py + synthetic_refiner.py (quick)" if quick else
+            "size": "configs/synthetic_cnn.py + synthetic_refiner.py (quick)" if quick else
                     "official: ViT-S 364x644, 256x256 gray map, 64 particles, 10 DDIM steps, top-k KDE, K = 1, "
                     "5 m crop -> 256x256, dense refiner d=128; full map 512x512 px",
             "dtype": "float32", "weights": "random", "backend": jax.default_backend(), "jax": jax.__version__,

@@ -1,6 +1,6 @@
 """Per-frame latency of sequential localization against a cold single-frame query (issue 23).
 
-At the synthetic size (configs/synthetic.py + configs/synthetic_refiner.py) and at the official
+At the synthetic size (configs/synthetic_cnn.py + configs/synthetic_refiner.py) and at the official
 size (configs s3d), one sequence (batch 1), random weights, interleaved rounds:
 
 - ``cold``: the whole coarse-to-fine query (:func:`~cf2loc_jax.localization.inference.localize_two_stage`);
@@ -45,7 +45,7 @@ def _configs(size: str):
         s1, r, sampler = bench2.configs()
         s1.model.depth_head = True  # the tracker's likelihood reads the depth head (ours; a linear layer)
         return s1, r, sampler
-    s1 = configlib.load("configs/synthetic.py")
+    s1 = configlib.load("configs/synthetic_cnn.py")
     r = configlib.load("configs/synthetic_refiner.py")
     return s1, experiment.model_config(r), inference.SamplerConfig.from_config(s1)
 

@@ -32,6 +32,7 @@ import ml_dtypes
 import numpy as np
 
 from cf2loc_jax.core.errors import InputError
+from cf2loc_jax.core.files import sha256_file
 
 FORMAT = "cf2loc-feature-cache"
 VERSION = 1
@@ -46,14 +47,6 @@ REPAIR = "rerun the same python -m cf2loc_jax.cache build to rewrite it"
 
 def shard_name(index: int) -> str:
     return f"features-{index:05d}.array_record"
-
-
-def sha256_file(path: str, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _write_json_atomic(path: str, obj: Any) -> None:

@@ -80,7 +80,7 @@ class AblationConfig:
 
     root: str = ""  # dataset root; "" = the quickstart's (generated as bin/quickstart does if absent)
     out: str = "runs/ablate"
-    stage1_config: str = "configs/synthetic.py"
+    stage1_config: str = "configs/synthetic_cnn.py"
     refiner_config: str = "configs/synthetic_refiner.py"
     stage1_steps: int = 0  # train.max_steps of each stage-1 run; 0 = the config's
     refiner_steps: int = 0  # train.max_steps of each refiner run; 0 = the config's

@@ -81,7 +81,8 @@ def fingerprint(config: ml_collections.ConfigDict, model: Stage1Model, frozen_pa
     """What the cached features depend on (without the split's frames): the frozen weights, the
     architecture of the frozen path (``model``'s, the stage-1 model for a refiner), the image pipeline."""
     c = model.config
-    vit = {k: v for k, v in dataclasses.asdict(c.vit).items() if k != "matmul_dtype"}  # precision says that
+    # not architecture: the precision (said below) and how the attention is chunked (the same rows)
+    vit = {k: v for k, v in dataclasses.asdict(c.vit).items() if k not in ("matmul_dtype", "attention_query_chunk")}
     return {"kind": "stage1 image grid" if config.stage == 1 else "stage-1 image tokens",
             "image_backbone": c.image_backbone, "token_grid": list(c.image_token_grid), "vit": vit,
             "image_branch": None if config.stage == 1 else {"feature_dim": c.feature_dim, "num_heads": c.num_heads,

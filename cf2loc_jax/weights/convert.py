@@ -32,7 +32,6 @@ directory that ``evaluate`` and ``localize`` accept (``config.json`` + ``checkpo
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
 import secrets
 import shutil
@@ -49,6 +48,7 @@ from cf2loc_jax.weights import checkpoints, keys as weights, torch_checkpoint
 from cf2loc_jax.data.layouts import Layout, get_layout
 from cf2loc_jax.models.encoders.vit import ViTConfig
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
+from cf2loc_jax.core.files import sha256_file
 from cf2loc_jax.models.stage1 import Stage1Config
 
 SCHEDULE_TOL = 1e-5  # max |checkpoint buffer - recomputed cosine schedule| accepted
@@ -379,14 +379,6 @@ def read_stage1_checkpoint(path: str) -> OfficialCheckpoint:
     return OfficialCheckpoint(path, state_dict, header, as_int(obj.get("epoch")), as_int(obj.get("global_step")))
 
 
-def sha256(path: str) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def schedule_max_diff(buffers: Mapping[str, np.ndarray], num_steps: int, cosine_s: float, path: str) -> float:
     """Max |checkpoint schedule buffer - :func:`diffusion.cosine_schedule`| over the four buffers."""
     ours = diffusion.cosine_schedule(num_steps, cosine_s)._asdict()
@@ -574,7 +566,7 @@ def convert_refiner_checkpoint(path: str, state_dict: Mapping, cfg: Mapping | No
     experiment.data_config(config)  # validates
     meta = {
         "stage": 2, "converted_from": "official",
-        "source": {"refiner": os.path.abspath(path), "refiner_sha256": sha256(path),
+        "source": {"refiner": os.path.abspath(path), "refiner_sha256": sha256_file(path),
                    "config": os.path.abspath(refiner_yaml) if refiner_yaml else "checkpoint hyper_parameters"},
         "image_branch": ("own copy (differs from stage 1's by max |diff| %.3g)" % image_diff if own
                          else "shared with stage 1 (the refiner's copy is identical)" if has_copy
@@ -629,7 +621,7 @@ def convert_official(stage1: str, official_config: str, out: str, dav2: str | No
     except InputError as e:
         raise InputError(e.message, stage1)
     params = converted.params
-    source: dict[str, Any] = {"stage1": os.path.abspath(stage1), "stage1_sha256": sha256(stage1),
+    source: dict[str, Any] = {"stage1": os.path.abspath(stage1), "stage1_sha256": sha256_file(stage1),
                               "backbone": "checkpoint"}
     if dav2:
         try:
@@ -640,7 +632,7 @@ def convert_official(stage1: str, official_config: str, out: str, dav2: str | No
         if has_backbone:
             source["backbone_max_abs_diff_to_dav2"] = _max_abs_diff(params["image_encoder"]["backbone"], backbone)
         params = weights.with_backbone(params, backbone)
-        source.update(dav2=os.path.abspath(dav2), dav2_sha256=sha256(dav2), backbone="dav2")
+        source.update(dav2=os.path.abspath(dav2), dav2_sha256=sha256_file(dav2), backbone="dav2")
 
     mapped = len(ckpt.state_dict) - len(converted.ignored) - len(converted.buffers)
     meta = {

@@ -23,7 +23,6 @@ The state dict is cached as ``.npz`` beside the user's other caches (``CF2LOC_CA
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib.metadata
 import os
 import re
@@ -33,6 +32,7 @@ import tempfile
 import numpy as np
 
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
+from cf2loc_jax.core.files import sha256_file
 from cf2loc_jax.models.encoders.vit import ViTConfig
 from cf2loc_jax.weights import keys
 
@@ -80,14 +80,6 @@ def resolve(spec: str, pin: Pinned = PINNED) -> str:
     return locate(pin) if spec == PACKAGE_SPEC else spec
 
 
-def sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def verify(path: str, pin: Pinned = PINNED) -> None:
     """Refuse anything but the pinned file: missing, truncated or grown, altered."""
     try:
@@ -97,7 +89,7 @@ def verify(path: str, pin: Pinned = PINNED) -> None:
     if size != pin.size:
         raise InputError(f"{size:,} bytes, the {pin.package} {pin.version} ViT file has {pin.size:,} "
                          f"(truncated or another file): {pin.install}", path)
-    digest = sha256(path)
+    digest = sha256_file(path)
     if digest != pin.sha256:
         raise InputError(f"sha256 {digest[:16]}... is not the {pin.package} {pin.version} ViT file's "
                          f"{pin.sha256[:16]}... (altered or another file): {pin.install}", path)

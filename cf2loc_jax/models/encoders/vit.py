@@ -45,8 +45,14 @@ class ViTConfig:
     # Not architecture: the inputs' dtype of every matmul ("float32" = parity; "bfloat16" with
     # fp32 accumulation: the config's ``precision = "bf16"``, set by experiment.model_config).
     matmul_dtype: str = "float32"
+    # Not architecture either: above this many tokens the self-attention runs one photo and this many
+    # query rows at a time (0 = all at once): [heads, chunk, N] scores live instead of [B, heads, N, N]
+    # (1197 tokens at the official size; 1.7-2.0x faster there on a 2-core CPU, docs/benchmarks.md).
+    attention_query_chunk: int = 256
 
     def __post_init__(self):
+        if self.attention_query_chunk < 0:
+            raise ValueError(f"vit.attention_query_chunk must be >= 0, got {self.attention_query_chunk}")
         if self.pos_embed_resample not in POS_EMBED_RESAMPLE:
             raise ValueError(f"vit.pos_embed_resample must be one of {POS_EMBED_RESAMPLE}, got {self.pos_embed_resample!r}")
 
@@ -88,12 +94,35 @@ def resample_pos_embed(pos: jax.Array, grid: tuple[int, int], cfg: ViTConfig) ->
     return interpolate.resize_separable(table, rows, cols).reshape(-1, pos.shape[-1])
 
 
+def attend(q: jax.Array, k: jax.Array, v: jax.Array, dtype: str = "float32", query_chunk: int = 0) -> jax.Array:
+    """``softmax(q k^T) v`` for ``q, k, v [B, H, N, D]`` (``q`` already scaled). With more than
+    ``query_chunk > 0`` tokens: one photo at a time and ``query_chunk`` query rows at a time, so that the
+    live scores are ``[H, chunk, N]`` whatever the batch (each row's softmax reads only its own scores:
+    the same rows); fewer tokens are computed at once, as without chunks."""
+
+    def rows(qc: jax.Array, kc: jax.Array, vc: jax.Array) -> jax.Array:
+        return matmul(jax.nn.softmax(matmul(qc, jnp.swapaxes(kc, -1, -2), dtype), axis=-1), vc, dtype)
+
+    _, h, n, d = q.shape
+    if not query_chunk or n <= query_chunk:
+        return rows(q, k, v)
+
+    def photo(qkv: tuple[jax.Array, jax.Array, jax.Array]) -> jax.Array:  # [H, N, D] each
+        qp, kp, vp = qkv
+        chunks = jnp.pad(qp, ((0, 0), (0, -n % query_chunk), (0, 0))).reshape(h, -1, query_chunk, d)
+        out = jax.lax.map(lambda qc: rows(qc, kp, vp), chunks.transpose(1, 0, 2, 3))  # [C, H, chunk, D]
+        return out.transpose(1, 0, 2, 3).reshape(h, -1, d)[:, :n]
+
+    return jax.lax.map(photo, (q, k, v))
+
+
 class Attention(nn.Module):
     """Fused ``qkv`` (rows q, k, v) multi-head self-attention, ``(B, H, N, D)`` matmuls."""
 
     dim: int
     num_heads: int
     matmul_dtype: str = "float32"
+    query_chunk: int = 0
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -103,8 +132,7 @@ class Attention(nn.Module):
         qkv = Linear(3 * c, kernel_init=init, bias_init=nn.initializers.zeros, matmul_dtype=dt, name="qkv")(x)
         qkv = qkv.reshape(b, n, 3, h, c // h).transpose(2, 0, 3, 1, 4)
         q, k, v = qkv[0] * ((c // h) ** -0.5), qkv[1], qkv[2]
-        probs = jax.nn.softmax(matmul(q, jnp.swapaxes(k, -1, -2), dt), axis=-1)
-        out = merge_heads(matmul(probs, v, dt))
+        out = merge_heads(attend(q, k, v, dt, self.query_chunk))
         return Linear(c, kernel_init=init, bias_init=nn.initializers.zeros, matmul_dtype=dt, name="proj")(out)
 
 
@@ -122,7 +150,7 @@ class Block(nn.Module):
         ls1 = self.param("ls1_gamma", nn.initializers.ones, (d,))
         ls2 = self.param("ls2_gamma", nn.initializers.ones, (d,))
         dt = cfg.matmul_dtype
-        h = Attention(d, cfg.num_heads, dt, name="attn")(LayerNorm(cfg.ln_eps, name="norm1")(x))
+        h = Attention(d, cfg.num_heads, dt, cfg.attention_query_chunk, name="attn")(LayerNorm(cfg.ln_eps, name="norm1")(x))
         x = x + h * ls1
         h = LayerNorm(cfg.ln_eps, name="norm2")(x)
         h = gelu(Linear(cfg.mlp_dim, kernel_init=init, bias_init=zeros, matmul_dtype=dt, name="fc1")(h))
