@@ -14,6 +14,7 @@ import yaml
 from cf2loc_jax import localize
 from cf2loc_jax.core import configlib
 from cf2loc_jax.evaluation import evaluate
+from cf2loc_jax.localization import localize as localize_work
 from cf2loc_jax.studies import diagnose
 from cf2loc_jax.training import train
 from cf2loc_jax.weights import checkpoints
@@ -136,8 +137,8 @@ def test_top_down_plans_are_flipped_for_the_model_and_back(trained_run, tiny_dat
     img, fmap = str(tiny_dataset / scene / "imgs" / "001.png"), tiny_dataset / scene / "map.png"
     m = cv2.imread(str(fmap), cv2.IMREAD_GRAYSCALE)
     cv2.imwrite(str(tmp_path / "top_down.png"), m[::-1])  # how the floor looks from above
-    a = localize.localize(img, str(fmap), str(run), 0.02, seed=5)
-    b = localize.localize(img, str(tmp_path / "top_down.png"), str(run), 0.02, seed=5, map_frame="top-down")
+    a = localize_work.localize(img, str(fmap), str(run), 0.02, seed=5)
+    b = localize_work.localize(img, str(tmp_path / "top_down.png"), str(run), 0.02, seed=5, map_frame="top-down")
     pa = np.array([a["pose"]["x_px"], a["pose"]["y_px"], a["pose"]["theta_rad"]])
     pb = np.array([b["pose"]["x_px"], b["pose"]["y_px"], b["pose"]["theta_rad"]])
     np.testing.assert_allclose(geometry.flip_rows_pose(pb, m.shape[0]), pa, atol=1e-3)

@@ -9,18 +9,18 @@ import shutil
 import jax
 import numpy as np
 import pytest
+from conftest import tiny_refiner_config
 
-from cf2loc_jax import localize
 from cf2loc_jax.core import sharding
+from cf2loc_jax.core.errors import InputError
+from cf2loc_jax.data.pipeline import stage2_loader
 from cf2loc_jax.evaluation import evaluate
 from cf2loc_jax.localization import inference
+from cf2loc_jax.localization import localize as localize_work
 from cf2loc_jax.models import experiment
-from cf2loc_jax.training import train
 from cf2loc_jax.training import init as train_init
+from cf2loc_jax.training import train
 from cf2loc_jax.weights import checkpoints
-from cf2loc_jax.data.pipeline import stage2_loader
-from cf2loc_jax.core.errors import InputError
-from conftest import tiny_refiner_config
 
 
 def test_refiner_run_directory(trained_refiner, trained_run):
@@ -86,13 +86,13 @@ def test_localize_matches_evaluate(trained_refiner, tmp_path):
     rec = json.loads((tmp_path / "ev" / "predictions.jsonl").read_text().splitlines()[0])
     ds = experiment.open_split(inference.load_run(str(run)).config, "test", progress=False)
     scene = ds.scenes[ds.locate(0)[0]]
-    out = localize.localize(str(scene.image_paths[0]), str(scene.map_path), str(run), resolution=scene.resolution)
+    out = localize_work.localize(str(scene.image_paths[0]), str(scene.map_path), str(run), resolution=scene.resolution)
     assert out["stages"] == 2 and len(out["refined"]) == 1
     # localize draws query key 0, evaluate the frame's id: the same for frame 0.
     np.testing.assert_allclose([out["coarse_pose"]["x_px"], out["coarse_pose"]["y_px"]], rec["coarse_px"][:2], atol=1e-2)
     np.testing.assert_allclose([out["pose"]["x_px"], out["pose"]["y_px"]], rec["pred_px"][:2], atol=0.5)
     assert out["pose"]["x_px"] == pytest.approx(out["refined"][0]["x_px"])
-    coarse = localize.localize(str(scene.image_paths[0]), str(scene.map_path), str(run), resolution=scene.resolution,
+    coarse = localize_work.localize(str(scene.image_paths[0]), str(scene.map_path), str(run), resolution=scene.resolution,
                                coarse=True)
     assert coarse["stages"] == 1 and "refined" not in coarse
     assert coarse["pose"] == out["coarse_pose"]
