@@ -51,6 +51,7 @@ from cf2loc_jax.models import diffusion, experiment, refiner
 from cf2loc_jax.training import cache
 from cf2loc_jax.training.init import initial_variables, with_stage1
 from cf2loc_jax.weights import checkpoints
+from cf2loc_jax.data import camera as camera_record
 from cf2loc_jax.data.feature_cache import FIELDS as CACHE_FIELDS
 from cf2loc_jax.data.pipeline import stage1_loader, stage2_loader
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
@@ -426,6 +427,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, progress
             raise InputError("workdir holds a run with a different model config; use a new --workdir", workdir)
     if primary:
         checkpoints.stage_config(workdir, config)  # a failed resume leaves config.json as it was
+        camera_record.write_camera(workdir, camera_record.dataset_camera(config))  # what localize converts photos to
 
     mesh = sharding.make_mesh(config.train.num_devices or None)
     data_cfg = experiment.data_config(config)

@@ -45,6 +45,7 @@ import yaml
 from cf2loc_jax.core import validate
 from cf2loc_jax.models import diffusion, experiment
 from cf2loc_jax.weights import checkpoints, keys as weights, torch_checkpoint
+from cf2loc_jax.data import camera as camera_record
 from cf2loc_jax.data.layouts import Layout, get_layout
 from cf2loc_jax.models.encoders.vit import ViTConfig
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
@@ -440,6 +441,7 @@ def _fresh_dir(prefix: str) -> str:
 
 def _write_run(path: str, config: ml_collections.ConfigDict, variables: dict, meta: dict) -> None:
     checkpoints.write_config(path, config)
+    camera_record.write_camera(path, camera_record.dataset_camera(config))  # the dataset's camera (docs/cameras.md)
     store = checkpoints.RunCheckpoints(path)
     try:
         store.save_best(0, variables, meta)
