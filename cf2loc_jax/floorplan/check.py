@@ -10,7 +10,13 @@ warnings. :func:`repair` applies the repairs that cannot change what the plan me
 * merging collinear door pieces (one opening drawn as two doors);
 * moving a door at most ``CheckConfig.snap_m`` across its line onto the middle of the walls
   along it (a door beside its wall line, or between two drawings of one wall);
+* dropping a stub: a wall shorter than ``max(CheckConfig.stub_m, wall_thickness)`` that ends on
+  a door's line inside its opening, its other end free (an annotation's wall-thickness artefact);
 * trimming a door end drawn at most ``snap_m`` past a wall that crosses it (past the corner);
+* splitting a door at a partition that ends on its line inside the opening (a T-junction) into
+  the pieces on either side, keeping a piece only if it is at least ``CheckConfig.min_door_m``
+  wide and, where some pieces are gaps in the walls and others lie over a wall, only the gaps
+  (the door drawn on past the junction over a plain wall);
 * snapping a door end that misses its wall by at most ``snap_m`` onto it;
 * dropping a door that spans no wall (an annotation over an open passage or in a room);
 * dropping rooms below ``CheckConfig.min_room_area_m2`` from the rooms (closets, shafts, label
@@ -26,8 +32,9 @@ the wall it runs along (``end-overhang``) or stops short of the next wall (``end
 over an opening with no wall along it (``no-wall``), a door that covers the whole wall piece it
 lies on, so that cutting its gap leaves nothing to hold it (``covers-wall``), and a door beside
 the wall line (``off-wall-line``). Walls that run through a doorway (``wall-crosses-door``: along
-it, or across it), a wall through the opening just beside the door's line, where the gap cut
-misses it (``wall-beside-door``), and rooms smaller than ``CheckConfig.min_room_area_m2``
+it, or across it: through the opening, or ending on its line, a stub or a partition), a wall
+through the opening just beside the door's line, where the gap cut misses it
+(``wall-beside-door``), and rooms smaller than ``CheckConfig.min_room_area_m2``
 (``room-too-small``: label boxes are not free space) are errors; rooms open to the outside
 (``open-to-outside``: rays from them leave the plan) are warnings. Distances are compared with
 :data:`cf2loc_jax.floorplan.geometry.ROUNDING_SLACK_M` of slack, so a plan exactly at a tolerance
@@ -37,6 +44,7 @@ passes in memory and after the JSON's rounding alike.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import os
 from typing import Sequence
@@ -60,6 +68,8 @@ class CheckConfig:
     end_tol_m: float = 0.02  # an end may miss its wall by max(this, end_tol_px) beyond half the
     end_tol_px: float = 2.0  # wall thickness (the pre-existing "on a wall" tolerance)
     snap_m: float = 0.15  # --fix moves, trims and snaps doors by at most this much
+    stub_m: float = 0.15  # --fix drops a free wall shorter than max(this, wall_thickness) ending in a doorway
+    min_door_m: float = 0.5  # a door piece split off at a partition is kept only this wide (a closet door)
     near_m: float = 0.5  # a parallel wall this close makes a door "off the wall line" (else "no wall")
     opening_min_m: float = 0.1  # an opening to the outside narrower than this is a raster artefact
     keep_small_rooms: bool = False  # --fix leaves rooms below min_room_area_m2 (errors) instead of dropping them
@@ -318,6 +328,100 @@ def _trim_span(st: _Door, crossings: list[tuple[int, float]], cfg: CheckConfig) 
     return lo, hi
 
 
+def stub_len(fp: Plan, cfg: CheckConfig) -> float:
+    """Walls shorter than this that end in a doorway are stubs: ``max(stub_m, wall_thickness)``."""
+    return max(cfg.stub_m, fp.wall_thickness)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Crossing:
+    """A wall across a door's opening: its position ``wall`` in the walls, the distance ``t``
+    from the door's ``s[0]``, whether it ends on the door's line (``tee``: a T-junction, not a
+    wall through the doorway) and whether it is a ``stub`` (a tee shorter than
+    :func:`stub_len` whose other end touches no wall but those along the door)."""
+
+    wall: int
+    t: float
+    tee: bool
+    stub: bool
+
+
+def _classify(s: np.ndarray, st: _Door, walls: np.ndarray, along: float, tol: float,
+              stub: float) -> list[_Crossing]:
+    """The walls crossing door ``s`` (:func:`_crossing_points`), told apart."""
+    slack = G.ROUNDING_SLACK_M
+    rel = st.sup.rel
+    on_line = rel.parallel & (rel.offset <= tol + slack)  # the door's own walls
+    out = []
+    for j, t in _crossing_points(s, st, walls, along, tol):
+        w = walls[j]
+        off = np.abs((w - s[0]) @ _normal(s))
+        near = int(np.argmin(off))
+        tee = bool(off[near] <= tol + slack)
+        short = tee and float(np.hypot(*(w[1] - w[0]))) < stub
+        others = ~on_line
+        others[j] = False
+        free = short and not (_point_seg(w[1 - near], walls[others])[0] <= tol + slack).any()
+        out.append(_Crossing(j, t, tee, free))
+    return out
+
+
+def _ways(crossings: list[_Crossing]) -> list[tuple[int, float]]:
+    """The crossings that stay once the stubs are dropped, as ``(wall, t)``."""
+    return [(c.wall, c.t) for c in crossings if not c.stub]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Piece:
+    """A stretch ``[lo, hi]`` (metres from ``s[0]``) of a door split at its partitions, and why
+    ``--fix`` drops it (``None``: kept)."""
+
+    lo: float
+    hi: float
+    drop: str | None
+
+
+def _split(st: _Door, crossings: list[_Crossing], span: tuple[float, float], cfg: CheckConfig,
+           along: float) -> list[_Piece]:
+    """The pieces of door stretch ``span`` between the partitions that end on its line inside
+    it (none: no such partition). A piece narrower than ``min_door_m`` is dropped (no door
+    fits there), and where some pieces are gaps in the walls and others lie over a wall, the
+    latter are (the door drawn on past the junction over a plain wall)."""
+    lo, hi = span
+    cuts = sorted({c.t for c in crossings if c.tee and not c.stub and lo < c.t < hi})
+    if not cuts:
+        return []
+    rel, slack = st.sup.rel, G.ROUNDING_SLACK_M
+    bounds = [lo, *cuts, hi]
+    stretches = list(itertools.pairwise(bounds))
+    wide = [b - a >= cfg.min_door_m - slack for a, b in stretches]
+    walled = [bool((st.sup.on_line & (np.minimum(rel.hi, b) - np.maximum(rel.lo, a) > along + slack)).any())
+              for a, b in stretches]
+    gaps = any(w and not v for w, v in zip(wide, walled))
+    out = []
+    for (a, b), w, v in zip(stretches, wide, walled):
+        why = (f"narrower than the {cfg.min_door_m:g} m minimum door" if not w else
+               "over a plain wall, where the rest of the door is a gap" if gaps and v else None)
+        out.append(_Piece(a, b, why))
+    return out
+
+
+def _opening_gap(a: np.ndarray, b: np.ndarray, walls: np.ndarray, tol: float, cfg: CheckConfig) -> float | None:
+    """How far apart doors ``a`` and ``b`` are when they are pieces of one opening (on one
+    line, at most ``tol`` apart, and no wall crosses that line where they meet: a partition
+    between them makes them two doors), else ``None``."""
+    rel = _along(a, b[None], cfg.parallel_deg)
+    lo, hi = float(rel.lo[0]), float(rel.hi[0])
+    gap = max(lo - rel.length, -hi)
+    if not (rel.parallel[0] and rel.offset[0] <= tol + G.ROUNDING_SLACK_M and gap <= tol):
+        return None
+    meet = sorted((rel.length, lo) if lo + hi >= rel.length else (hi, 0.0))
+    pad = max(tol, G.MIN_SEGMENT_M)
+    join = np.stack([a[0] + (meet[0] - pad) * rel.u, a[0] + (meet[1] + pad) * rel.u])
+    across = ~_along(join, walls, cfg.parallel_deg).parallel
+    return None if any(G.segments_intersect(join, w) for w in walls[across]) else max(gap, 0.0)
+
+
 # --------------------------------------------------------------------------- checks
 
 
@@ -433,21 +537,17 @@ def _opening_problems(fp: Plan, cfg: CheckConfig, usable: dict[str, np.ndarray])
     """Doors and windows against the walls; walls against the doors."""
     wi = usable["wall"]
     walls = fp.walls[wi]
-    tol, along = touch_tol(fp, cfg), along_tol(fp, cfg)
+    tol, along, stub = touch_tol(fp, cfg), along_tol(fp, cfg), stub_len(fp, cfg)
     out: list[Finding] = []
     doors = fp.doors
     # Collinear door pieces: one opening drawn as several doors.
     inner: set[tuple[int, int]] = set()
     di = usable["door"]
     for a_pos, i in enumerate(di):
-        if len(di) <= a_pos + 1:
-            break
-        others = doors[di[a_pos + 1:]]
-        rel = _along(doors[i], others, cfg.parallel_deg)
-        gap = np.maximum(rel.lo - rel.length, -rel.hi)
-        for k in np.nonzero(rel.parallel & (rel.offset <= tol + G.ROUNDING_SLACK_M) & (gap <= tol))[0]:
-            j = int(di[a_pos + 1 + k])
-            g = max(float(gap[k]), 0.0)
+        for j in map(int, di[a_pos + 1:]):
+            g = _opening_gap(doors[i], doors[j], walls, tol, cfg)
+            if g is None:
+                continue
             out.append(Finding("split-door", f"doors {i} and {j}",
                                f"are pieces of one opening on one line ({g:.3f} m apart)",
                                tuple(doors[j][0]), g, fix="merges them"))
@@ -461,7 +561,7 @@ def _opening_problems(fp: Plan, cfg: CheckConfig, usable: dict[str, np.ndarray])
         s = doors[i]
         st = _door(s, walls, tol, along, cfg, frozenset(e for e in (0, 1) if (i, e) in inner))
         name = f"door {i} {_fmt(s[0])}-{_fmt(s[1])}"
-        out += _crossings(name, s, st, walls, wi, along, tol, cfg)
+        out += _crossings(name, s, st, walls, wi, along, tol, stub, cfg)
         if st.sup.covered.any():
             continue  # reported with the covered wall
         out += _beside(name, s, st, walls, wi, tol)
@@ -526,8 +626,8 @@ def _beside(name: str, s: np.ndarray, st: _Door, walls: np.ndarray, wi: np.ndarr
 
 
 def _crossings(name: str, s: np.ndarray, st: _Door, walls: np.ndarray, wi: np.ndarray,
-               along: float, tol: float, cfg: CheckConfig) -> list[Finding]:
-    """Walls that run through a door's opening (doors must be gaps)."""
+               along: float, tol: float, stub: float, cfg: CheckConfig) -> list[Finding]:
+    """Walls that run through a door's opening (doors must be gaps); ``stub``: :func:`stub_len`."""
     out = []
     sup, bad = st.sup, st.bad
     rel = sup.rel
@@ -542,19 +642,38 @@ def _crossings(name: str, s: np.ndarray, st: _Door, walls: np.ndarray, wi: np.nd
         out.append(Finding("covers-wall", f"wall {wi[j]}", f"lies entirely under {name} ({length:.3f} m; doors "
                            f"must be gaps){alone}", tuple(0.5 * (w[0] + w[1])), sup.end_d[k] if bad else None,
                            fix=None if bad else "removes it"))
+    crossings = _classify(s, st, walls, along, tol, stub)
+    lo, hi = _trim_span(st, _ways(crossings), cfg)
+    pieces = _split(st, crossings, (lo, hi), cfg, along)
+    kept = [p for p in pieces if p.drop is None]
     overlap = _overlap(rel)
-    for j in np.nonzero(sup.on_line & ~sup.covered & (overlap > along + G.ROUNDING_SLACK_M))[0]:
+    slack = G.ROUNDING_SLACK_M
+    for j in np.nonzero(sup.on_line & ~sup.covered & (overlap > along + slack))[0]:
         t0 = max(float(rel.lo[j]), 0.0)
         at = s[0] + rel.u * (t0 + overlap[j] / 2)
+        # A wall only under pieces a split drops (a plain wall the door was drawn on over) stays.
+        under = not kept or any(min(float(rel.hi[j]), p.hi) - max(float(rel.lo[j]), p.lo) > along + slack
+                                for p in kept)
         out.append(Finding("wall-crosses-door", f"wall {wi[j]}", f"runs {overlap[j]:.3f} m through {name} "
-                           "(doors must be gaps in the walls)", tuple(at), float(overlap[j]), fix="cuts the gap"))
-    crossings = _crossing_points(s, st, walls, along, tol)
-    lo, hi = _trim_span(st, crossings, cfg)
-    for j, t in crossings:
-        trimmed = (t <= lo or t >= hi) and hi - lo > G.MIN_SEGMENT_M
-        out.append(Finding("wall-crosses-door", f"wall {wi[j]}", f"crosses {name} {t:.3f} m from its end "
-                           "(doors must be gaps in the walls)", tuple(s[0] + t * rel.u), min(t, rel.length - t),
-                           fix="trims the door's end to it" if trimmed else None))
+                           "(doors must be gaps in the walls)", tuple(at), float(overlap[j]),
+                           fix="cuts the gap" if under else "drops the door's piece over it (a plain wall)"))
+    for c in crossings:
+        w = walls[c.wall]
+        length = float(np.hypot(*(w[1] - w[0])))
+        trimmed = (c.t <= lo or c.t >= hi) and hi - lo > G.MIN_SEGMENT_M
+        if c.stub:
+            what, fix = f"a {length:.3f} m stub ending on its line", "drops the stub"
+        elif trimmed:
+            what, fix = "", "trims the door's end to it"
+        elif c.tee:
+            what = f"a {length:.3f} m partition ending on its line"
+            fix = "splits the door at it" if kept else None
+            what += "" if kept else f" with no piece at least {cfg.min_door_m:g} m wide beside it"
+        else:
+            what, fix = "running through the doorway", None
+        out.append(Finding("wall-crosses-door", f"wall {wi[c.wall]}", f"crosses {name} {c.t:.3f} m from its end"
+                           f"{', ' + what if what else ''} (doors must be gaps in the walls)",
+                           tuple(s[0] + c.t * rel.u), min(c.t, rel.length - c.t), fix=fix))
     return out
 
 
@@ -632,6 +751,12 @@ class _Work:
         return [(k, s) for k, s in enumerate(self.fp.doors)
                 if np.all(np.isfinite(s)) and np.hypot(*(s[1] - s[0])) >= G.MIN_SEGMENT_M]
 
+    def without_walls(self, drop: set[int]) -> _Work:
+        """The plan less the walls at positions ``drop`` (of ``fp.walls``)."""
+        keep = [j for j in range(len(self.fp.walls)) if j not in drop]
+        return dataclasses.replace(self, fp=dataclasses.replace(self.fp, walls=self.fp.walls[keep].reshape(-1, 2, 2)),
+                                   wall_ids=tuple(self.wall_ids[j] for j in keep))
+
     def with_doors(self, doors: np.ndarray, ids: Sequence[int] | None = None) -> "_Work":
         return dataclasses.replace(self, fp=dataclasses.replace(self.fp, doors=np.asarray(doors).reshape(-1, 2, 2)),
                                    door_ids=self.door_ids if ids is None else tuple(ids))
@@ -651,15 +776,15 @@ def _drop_zero_length(fp: Plan, changes: list[str]) -> _Work:
 
 def _merge_split_doors(work: _Work, cfg: CheckConfig, changes: list[str]) -> _Work:
     tol = touch_tol(work.fp, cfg)
+    walls, _ = work.walls()
     doors, ids = list(work.fp.doors), list(work.door_ids)
     merged = True
     while merged:
         merged = False
         for a in range(len(doors)):
             for b in range(a + 1, len(doors)):
-                rel = _along(doors[a], np.asarray(doors[b])[None], cfg.parallel_deg)
-                gap = max(float(rel.lo[0]) - rel.length, -float(rel.hi[0]))
-                if rel.parallel[0] and rel.offset[0] <= tol + G.ROUNDING_SLACK_M and gap <= tol:
+                if _opening_gap(doors[a], doors[b], walls, tol, cfg) is not None:
+                    rel = _along(doors[a], np.asarray(doors[b])[None], cfg.parallel_deg)
                     lo, hi = min(0.0, float(rel.lo[0])), max(rel.length, float(rel.hi[0]))
                     new = np.stack([doors[a][0] + lo * rel.u, doors[a][0] + hi * rel.u])
                     changes.append(f"merged door pieces: door {ids[a]} {_fmt(doors[a][0])}-{_fmt(doors[a][1])} "
@@ -696,6 +821,28 @@ def _move_doors_onto_line(work: _Work, cfg: CheckConfig, changes: list[str]) -> 
     return work.with_doors(doors)
 
 
+def _drop_stubs(work: _Work, cfg: CheckConfig, changes: list[str]) -> _Work:
+    """Stubs (walls shorter than :func:`stub_len` ending on a door's line inside its opening,
+    the other end free): an annotation's wall-thickness artefact, not a wall."""
+    fp = work.fp
+    walls, wi = work.walls()
+    tol, along, stub = touch_tol(fp, cfg), along_tol(fp, cfg), stub_len(fp, cfg)
+    drop: set[int] = set()
+    for k, s in work.doors():
+        if len(walls) == 0:
+            break
+        st = _door(s, walls, tol, along, cfg)
+        for c in _classify(s, st, walls, along, tol, stub):
+            j = int(wi[c.wall])
+            if c.stub and j not in drop:
+                drop.add(j)
+                w = walls[c.wall]
+                changes.append(f"dropped {work.wall_name(wi, c.wall)} {_fmt(w[0])}-{_fmt(w[1])} "
+                               f"({np.hypot(*(w[1] - w[0])):.3f} m): a stub ending on door {work.door_ids[k]}'s "
+                               f"line inside its opening, shorter than {stub:.3f} m (stub_m or the wall thickness)")
+    return work.without_walls(drop)
+
+
 def _trim_door_ends(work: _Work, cfg: CheckConfig, changes: list[str]) -> _Work:
     """Door ends drawn at most ``snap_m`` past a wall that crosses the door: cut back to it."""
     fp = work.fp
@@ -719,6 +866,39 @@ def _trim_door_ends(work: _Work, cfg: CheckConfig, changes: list[str]) -> _Work:
                                f"({np.hypot(*(new[e] - s[e])):.3f} m, where {work.wall_name(wi, j)} crosses it)")
         doors[k] = new
     return work.with_doors(doors)
+
+
+def _split_doors_at_partitions(work: _Work, cfg: CheckConfig, changes: list[str]) -> _Work:
+    """Doors drawn across a T-junction: cut at each partition that ends on the door's line
+    inside the opening, into the pieces :func:`_split` keeps (in the door's place, with its
+    number); a door none of whose pieces is kept stays whole (an error)."""
+    fp = work.fp
+    walls, wi = work.walls()
+    tol, along, stub = touch_tol(fp, cfg), along_tol(fp, cfg), stub_len(fp, cfg)
+    measured = dict(work.doors()) if len(walls) else {}
+    doors, ids = [], []
+    for k, s in enumerate(fp.doors):
+        st = _door(s, walls, tol, along, cfg) if k in measured else None
+        crossings = _classify(s, st, walls, along, tol, stub) if st else []
+        pieces = _split(st, crossings, (0.0, st.sup.rel.length), cfg, along) if st else []
+        kept = [p for p in pieces if p.drop is None]
+        if not kept:
+            doors.append(s)
+            ids.append(work.door_ids[k])
+            continue
+        u = st.sup.rel.u
+        seg = {p: np.stack([s[0] + p.lo * u, s[0] + p.hi * u]) for p in pieces}
+        at = [c.wall for c in crossings if c.tee and not c.stub]
+        what = "a partition" if len(at) == 1 else "partitions"
+        line = (f"split door {work.door_ids[k]} {_fmt(s[0])}-{_fmt(s[1])} at {work.wall_name(wi, np.array(at))} "
+                f"({what} ending on its line inside the opening) into {len(kept)} "
+                f"piece{'s' * (len(kept) != 1)}: "
+                + ", ".join(f"{_fmt(seg[p][0])}-{_fmt(seg[p][1])} ({p.hi - p.lo:.3f} m)" for p in kept))
+        changes.append(line + "".join(f"; dropped {_fmt(seg[p][0])}-{_fmt(seg[p][1])} ({p.hi - p.lo:.3f} m): {p.drop}"
+                                      for p in pieces if p.drop is not None))
+        doors += [seg[p] for p in kept]
+        ids += [work.door_ids[k]] * len(kept)
+    return work.with_doors(np.asarray(doors), ids)
 
 
 def _snap_door_ends(work: _Work, cfg: CheckConfig, changes: list[str]) -> _Work:
@@ -791,7 +971,9 @@ def repair(fp: Plan, cfg: CheckConfig = CheckConfig()) -> tuple[Plan, list[str]]
     work = _drop_zero_length(fp, changes)
     work = _merge_split_doors(work, cfg, changes)
     work = _move_doors_onto_line(work, cfg, changes)
+    work = _drop_stubs(work, cfg, changes)
     work = _trim_door_ends(work, cfg, changes)
+    work = _split_doors_at_partitions(work, cfg, changes)
     work = _snap_door_ends(work, cfg, changes)
     work = _drop_doors_over_no_wall(work, cfg, changes)
     if not cfg.keep_small_rooms:
