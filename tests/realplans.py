@@ -16,8 +16,12 @@ writes it, with what real annotations are full of:
   open passage (no wall there);
 * thin-walled plans (rooms share the wall line) and thick-walled ones (rooms are the faces,
   the door on the wall's centre line, the outside face of the exterior walls not drawn);
+* T-junctions in doorways, drawn from a stream of their own (the rest of each plan is as without
+  them): a stub of 3-13 cm ending on a door's line inside its opening (``Literal.stubs``), a
+  partition of 0.5-1.7 m ending there (``Literal.partitions``), and long doors of 1.5-5.6 m drawn
+  across one or two such partitions (``Literal.long_doors``);
 * now and then a defect no safe repair can fix (``Literal.unfixable``): a door 0.25-0.4 m
-  beside any wall.
+  beside any wall, or a wall drawn straight through a doorway.
 
 ``Literal`` keeps what was injected, so a test can demand that ``--fix`` reports each repair.
 """
@@ -25,6 +29,7 @@ writes it, with what real annotations are full of:
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -71,6 +76,23 @@ PASSAGE_BAND_M = 0.05  # an outline edge this close to an open passage's line (b
 MIN_PIECE_M = 0.01  # wall pieces left by an open passage shorter than this are not drawn
 THICKNESSES = (0.0, 0.0, 0.0, 0.1, 0.12, 0.15, 0.2)
 RESOLUTIONS = (0.02, 0.02, 0.01)
+JUNCTION_STREAM = 29  # the T-junction cases draw from np.random.default_rng([seed, this])
+STUB_P, STUB_M = 0.3, (0.03, 0.13)  # per plan: a stub this long ending in a doorway
+STUB_AT = (0.2, 0.8)  # where along the door (a fraction of it)
+PARTITION_P, PARTITION_M = 0.3, (0.5, 1.7)  # per plan: a partition this long ending in a doorway ...
+PARTITION_END_M = 0.2  # ... at least this far from the door's ends (beyond the checker's 0.15 m trim) ...
+MIN_DOOR_M = 0.5  # ... leaving a piece at least this wide (the checker's min_door_m) on one side
+LONG_DOOR_P, LONG_DOOR_M = 0.3, (1.5, 5.6)  # per plan: a door this long along one wall piece ...
+LONG_PARTITIONS = (1, 3)  # ... across this many partitions, from .. below
+THROUGH_P, THROUGH_M = 0.04, (0.2, 0.5)  # per plan: a wall through a doorway, this far on each side
+POKE_M = (0.001, 0.003)  # a junction wall's end passes the door's line by this much
+JUNCTION_CLEAR_M = 0.25  # a junction wall keeps this far from the other walls and doors
+CHECK_TOL = (2, 0.02)  # the checker's end tolerance beyond half the wall: max(2 px, 2 cm) ...
+CHECK_SNAP_M = 0.15  # ... and how far --fix moves a door onto its walls
+CLEAN_MARGIN_M = 0.004  # a junction's door has its walls this much inside that tolerance
+PARALLEL_SIN = 0.087  # sin 5 deg: the checker's "along"
+TRIES = 20  # random picks per injected case before it is left out
+FACE_PROBE_M = 0.05  # a wall is a room's face when the point this far off its middle is in the room
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +106,9 @@ class Literal:
     overshooting_doors: tuple[int, ...]  # drawn past a corner: --fix trims or snaps them to the wall there
     leaves: tuple[int, ...]  # the two leaves of double doors, in pairs: --fix merges them
     unfixable: str | None  # the defect --fix must leave alone (None: the plan is fixable)
+    stubs: tuple[tuple[int, int], ...] = ()  # (wall, door): a stub ending in the doorway, --fix drops it
+    partitions: tuple[tuple[int, int], ...] = ()  # (wall, door): a partition ending there, --fix splits the door
+    long_doors: tuple[int, ...] = ()  # 1.5-5.6 m doors drawn across partitions (in ``partitions``)
 
 
 Rect = tuple[float, float, float, float]  # x0, y0, x1, y1 (centre lines)
@@ -298,6 +323,12 @@ def literal_plan(seed: int) -> Literal:
             for pa, pb in pieces:
                 walls += _minus_openings(pa, pb, openings, t)
     small = tuple(k for k, p in enumerate(rooms_out) if _area(p) < MIN_ROOM_AREA_M2)
+    big = [p for k, p in enumerate(rooms_out) if k not in small]
+    junctions = _Junctions(np.random.default_rng([seed, JUNCTION_STREAM]), walls, doors, big, t,
+                           t / 2 + max(CHECK_TOL[0] * res, CHECK_TOL[1]) - CLEAN_MARGIN_M)
+    plain = [k for k, v in enumerate(kinds) if v == "door"]
+    stubs, partitions, long_doors = junctions.inject(plain)
+    through = "unfixable" not in kinds and junctions.through(plain)
     plan = {
         "format": "cf2loc-floorplan", "version": 1, "resolution": res, "wall_thickness": t,
         "walls": [np.round(w, 6).tolist() for w in walls],
@@ -305,8 +336,174 @@ def literal_plan(seed: int) -> Literal:
         "rooms": [{"polygon": np.round(p, 6).tolist(), "label": lab} for p, lab in zip(rooms_out, room_labels)],
     }
     pick = lambda kind: tuple(k for k, v in enumerate(kinds) if v == kind)  # noqa: E731
-    return Literal(plan, small, pick("stray"), pick("off-line"), pick("overshoot"), pick("leaf"),
-                   "door beside any wall" if "unfixable" in kinds else None)
+    unfixable = "door beside any wall" if "unfixable" in kinds else "wall through a door" if through else None
+    return Literal(plan, small, pick("stray"), pick("off-line"), pick("overshoot"), pick("leaf"), unfixable,
+                   stubs, partitions, long_doors)
+
+
+def _seg_dist(p: np.ndarray, q: np.ndarray) -> float:
+    """Distance between segments ``p`` and ``q`` (0 where they cross)."""
+    def side(a, b, c):
+        return np.sign((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+
+    if side(*p, q[0]) * side(*p, q[1]) < 0 and side(*q, p[0]) * side(*q, p[1]) < 0:
+        return 0.0
+    return min(_point_dist(a, s) for a, s in ((p[0], q), (p[1], q), (q[0], p), (q[1], p)))
+
+
+def _point_dist(a: np.ndarray, s: np.ndarray) -> float:
+    d = s[1] - s[0]
+    f = np.clip(float((a - s[0]) @ d) / float(d @ d), 0.0, 1.0)
+    return float(np.hypot(*(a - s[0] - f * d)))
+
+
+def _inside(pt: np.ndarray, poly: np.ndarray) -> bool:
+    """Even-odd point-in-polygon test."""
+    x, y = pt
+    a, b = poly, np.roll(poly, -1, axis=0)
+    crosses = (a[:, 1] > y) != (b[:, 1] > y)
+    xs = a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / np.where(crosses, b[:, 1] - a[:, 1], 1.0)
+    return bool(np.sum(crosses & (xs > x)) % 2)
+
+
+@dataclasses.dataclass
+class _Junctions:
+    """Injects the T-junction cases into a drawn plan (``walls`` and ``doors`` are extended in
+    place). Only into "clean" doors: every wall along them within ``tol`` of their line and
+    none across them, so that no other repair moves them off the junction."""
+
+    rng: np.random.Generator
+    walls: list[np.ndarray]
+    doors: list[np.ndarray]
+    rooms: list[np.ndarray]  # the rooms a partition may stand in
+    t: float
+    tol: float
+
+    def _along(self, door: np.ndarray) -> list[int]:
+        """The walls along ``door``: parallel, overlapping it, their line within the checker's
+        snap plus ``tol``."""
+        u = (door[1] - door[0]) / np.hypot(*(door[1] - door[0]))
+        n = np.array([-u[1], u[0]])
+        length = float((door[1] - door[0]) @ u)
+        out = []
+        for j, w in enumerate(self.walls):
+            e = w[1] - w[0]
+            if abs(float(u[0] * e[1] - u[1] * e[0])) > PARALLEL_SIN * np.hypot(*e):
+                continue
+            lo, hi = sorted(float((x - door[0]) @ u) for x in w)
+            if hi > 0 and lo < length and abs(float((w[0] - door[0]) @ n)) <= CHECK_SNAP_M + self.tol:
+                out.append(j)
+        return out
+
+    def _clean(self, door: np.ndarray) -> bool:
+        """Whether every wall along ``door`` is within ``tol`` of its line and none crosses it."""
+        along = self._along(door)
+        for j in along:
+            w = self.walls[j]
+            e = (w[1] - w[0]) / np.hypot(*(w[1] - w[0]))
+            if max(abs(float(e[0] * (x - w[0])[1] - e[1] * (x - w[0])[0])) for x in door) > self.tol:
+                return False
+        return bool(along) and not any(_seg_dist(door, w) == 0.0 for j, w in enumerate(self.walls) if j not in along)
+
+    def _clear(self, wall: np.ndarray, door: int, skip: list[int]) -> bool:
+        """Whether ``wall`` keeps ``JUNCTION_CLEAR_M`` from every wall but ``skip`` and every
+        door but ``door``, and ends in a room."""
+        return (any(_inside(wall[1], r) for r in self.rooms)
+                and all(_seg_dist(wall, w) >= JUNCTION_CLEAR_M for j, w in enumerate(self.walls) if j not in skip)
+                and all(_seg_dist(wall, d) >= JUNCTION_CLEAR_M for k, d in enumerate(self.doors) if k != door))
+
+    def _cross(self, k: int, at: float, length: tuple[float, float], through: bool = False) -> int | None:
+        """A wall across door ``k`` at ``at`` m from its ``[0]`` end, ``length`` long on one side
+        (a random one that fits) and past its line by ``POKE_M`` on the other (``through``: by
+        ``length`` as well); its index, or ``None`` where neither side fits."""
+        d = self.doors[k]
+        u = (d[1] - d[0]) / np.hypot(*(d[1] - d[0]))
+        n = np.array([-u[1], u[0]])
+        p = d[0] + at * u
+        reach, back = self.rng.uniform(*length), self.rng.uniform(*(length if through else POKE_M))
+        skip = self._along(d)
+        for side in self.rng.permutation([-1.0, 1.0]):
+            wall = np.stack([p - side * back * n, p + side * reach * n])
+            if self._clear(wall, k, skip) and (not through or self._clear(wall[::-1], k, skip)):
+                self.walls.append(wall)
+                return len(self.walls) - 1
+        return None
+
+    def _on_a_door(self, doors: list[int], where: Callable[[float], float | None], length: tuple[float, float],
+                   through: bool = False) -> list[tuple[int, int]]:
+        """A wall across one of ``doors`` (a random one) at ``where(its length)`` m from its end
+        (``None``: not on that door), as :meth:`_cross` draws it: ``[(wall, door)]``, or ``[]``
+        after ``TRIES`` misses."""
+        for _ in range(TRIES if doors else 0):
+            k = doors[int(self.rng.integers(len(doors)))]
+            at = where(float(np.hypot(*(self.doors[k][1] - self.doors[k][0]))))
+            j = None if at is None else self._cross(k, at, length, through)
+            if j is not None:
+                return [(j, k)]
+        return []
+
+    def _partition_at(self, length: float) -> float | None:
+        """``PARTITION_END_M`` or more from one end and ``MIN_DOOR_M`` plus that from the other."""
+        room = length - MIN_DOOR_M - 2 * PARTITION_END_M
+        if room <= 0:
+            return None
+        at = PARTITION_END_M + self.rng.uniform(0, room)
+        return at if self.rng.random() < 0.5 else length - at
+
+    def inject(self, plain: list[int]) -> tuple[tuple[tuple[int, int], ...], tuple[tuple[int, int], ...],
+                                                tuple[int, ...]]:
+        """Into the ``plain`` doors, a stub, a partition and a long door across partitions, each
+        with its probability: ``(stubs, partitions, long_doors)`` as :class:`Literal` records them."""
+        clean = [k for k in plain if self._clean(self.doors[k])]
+        draw = self.rng.random(3)
+        stubs = self._on_a_door(clean, lambda n: self.rng.uniform(*STUB_AT) * n, STUB_M) if draw[0] < STUB_P else []
+        partitions = self._on_a_door(clean, self._partition_at, PARTITION_M) if draw[1] < PARTITION_P else []
+        long_doors = []
+        for _ in range(TRIES if draw[2] < LONG_DOOR_P else 0):
+            k = self._long_door()
+            if k is not None:
+                long_doors.append(k)
+                partitions += self._partitions(k)
+                break
+        return tuple(stubs), tuple(partitions), tuple(long_doors)
+
+    def _long_door(self) -> int | None:
+        """A 1.5-5.6 m door along a random wall piece long enough to hold it (on the wall's
+        centre line: half the thickness outside a room's face), or ``None`` where it is not clean."""
+        w = self.walls[int(self.rng.integers(len(self.walls)))]
+        span = float(np.hypot(*(w[1] - w[0])))
+        margin = DOOR_MARGIN_M + self.t / 2 + JUNCTION_CLEAR_M
+        if span - 2 * margin < LONG_DOOR_M[0]:
+            return None
+        u = (w[1] - w[0]) / span
+        n = np.array([-u[1], u[0]])
+        mid = 0.5 * (w[0] + w[1])
+        inward = 1.0 if any(_inside(mid + FACE_PROBE_M * n, r) for r in self.rooms) else -1.0
+        length = self.rng.uniform(LONG_DOOR_M[0], min(LONG_DOOR_M[1], span - 2 * margin))
+        start = self.rng.uniform(margin, span - margin - length)
+        door = np.stack([w[0] + start * u, w[0] + (start + length) * u]) - inward * self.t / 2 * n
+        if not self._clean(door) or any(_seg_dist(door, d) < JUNCTION_CLEAR_M for d in self.doors):
+            return None
+        self.doors.append(door)
+        return len(self.doors) - 1
+
+    def _partitions(self, k: int) -> list[tuple[int, int]]:
+        """One or two partitions across long door ``k``, ``PARTITION_END_M`` from its ends."""
+        length = float(np.hypot(*(self.doors[k][1] - self.doors[k][0])))
+        out = []
+        for _ in range(int(self.rng.integers(*LONG_PARTITIONS))):
+            j = self._cross(k, self.rng.uniform(PARTITION_END_M, length - PARTITION_END_M), PARTITION_M)
+            if j is not None:
+                out.append((j, k))
+        return out
+
+    def through(self, plain: list[int]) -> bool:
+        """With ``THROUGH_P``, a wall straight through the middle of one of the clean ``plain``
+        doors (rooms on both sides): past every safe repair. Whether it was drawn."""
+        if self.rng.random() >= THROUGH_P:
+            return False
+        clean = [k for k in plain if self._clean(self.doors[k])]
+        return bool(self._on_a_door(clean, lambda n: 0.5 * n, THROUGH_M, through=True))
 
 
 def _area(p: np.ndarray) -> float:

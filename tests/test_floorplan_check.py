@@ -371,6 +371,141 @@ def test_fix_drops_a_door_that_spans_no_wall():
     np.testing.assert_array_equal(fixed.walls, fp.walls)  # the raster stays as it was
 
 
+# T-junctions in a doorway: a wall of room B that ends on the line of the 1.4 m door from A
+# into B (4.51, 1.21-2.61), poking 1 mm through it, and how far it runs into B.
+WIDE = [[4.51, 1.21], [4.51, 2.61]]
+
+
+def _tee(y: float, length: float) -> list[list[float]]:
+    return [[4.509, y], [4.51 + length, y]]
+
+
+def _pieces_within(pieces: np.ndarray, door) -> list[tuple[float, float]]:
+    """Each piece as its extent along ``door`` (metres from its first end), asserting that it
+    lies on the door's line and within its span."""
+    d = np.asarray(door, float)
+    u = (d[1] - d[0]) / np.hypot(*(d[1] - d[0]))
+    out = []
+    for p in pieces:
+        off = np.abs(plan_geometry._cross(u, p - d[0]))
+        t = sorted(float((x - d[0]) @ u) for x in p)
+        assert off.max() < 1e-6 and -1e-6 < t[0] < t[1] < np.hypot(*(d[1] - d[0])) + 1e-6, (p, door)
+        out.append((t[0], t[1]))
+    return sorted(out)
+
+
+@pytest.mark.parametrize("length, thickness, stub", [
+    (0.09, 0.0, True),  # a 9 cm artefact of the annotation's wall thickness
+    (0.149, 0.0, True),  # just under stub_m
+    (0.18, 0.0, False),  # longer than stub_m: a partition, the door is split at it
+    (0.18, 0.2, True),  # shorter than the plan's 0.2 m walls
+])
+def test_fix_drops_a_stub_ending_in_a_doorway(length, thickness, stub):
+    fp = plan(OUTLINES + [_tee(1.71, length)], doors=[WIDE], wall_thickness=thickness)
+    (f,) = [f for f in errors_of(fp) if f.subject == "wall 8"]
+    assert f.kind == "wall-crosses-door" and f.distance_m == pytest.approx(0.5)
+    assert f.fix == ("drops the stub" if stub else "splits the door at it") and "ending on its line" in f.message
+    fixed, changes = C.repair(fp)
+    assert errors_of(fixed) == []
+    if stub:
+        head = f"dropped wall 8 (4.509, 1.710)-({4.51 + length:.3f}, 1.710) ({length + 0.001:.3f} m): "
+        assert changes[0].startswith(head + "a stub ending on door 0's line inside its opening")
+        bare, _ = C.repair(plan(OUTLINES, doors=[WIDE], wall_thickness=thickness))
+        np.testing.assert_array_equal(fixed.walls, bare.walls)  # nothing else changed
+        np.testing.assert_array_equal(fixed.doors, [WIDE])
+    else:
+        assert not any(c.startswith("dropped wall") for c in changes) and len(fixed.doors) == 2
+    assert C.repair(fixed)[1] == []
+
+
+def test_a_short_wall_joined_to_another_is_no_stub():
+    # The last 9 cm of a partition drawn in two pieces: dropping it would open the partition's end.
+    fp = plan(OUTLINES + [_tee(1.81, 0.09), [[4.6, 1.81], [5.8, 1.81]]], doors=[WIDE])
+    (f,) = [f for f in errors_of(fp) if f.subject == "wall 8"]
+    assert f.fix == "splits the door at it"
+    fixed, changes = C.repair(fp)
+    assert errors_of(fixed) == [] and len(fixed.walls) >= len(fp.walls) and not any("stub" in c for c in changes)
+
+
+@pytest.mark.parametrize("y, kept", [
+    (1.91, [(0.0, 0.7), (0.7, 1.4)]),  # in the middle: two doors, one into each side of the partition
+    (1.51, [(0.3, 1.4)]),  # 0.3 m from the end: that side is no door, the rest is
+])
+def test_fix_splits_a_door_at_a_partition_ending_in_its_opening(y, kept):
+    part = _tee(y, 1.2)
+    fp = plan(OUTLINES + [part], doors=[WIDE])
+    (f,) = [f for f in errors_of(fp) if f.subject == "wall 8"]
+    assert f.fix == "splits the door at it" and "a 1.201 m partition ending on its line" in f.message
+    fixed, changes = C.repair(fp)
+    assert errors_of(fixed) == []
+    (line,) = [c for c in changes if c.startswith("split")]
+    assert line.startswith("split door 0 (4.510, 1.210)-(4.510, 2.610) at wall 8 (a partition ending on its line "
+                           f"inside the opening) into {len(kept)} piece")
+    assert ("narrower than the 0.5 m minimum door" in line) == (len(kept) == 1)
+    np.testing.assert_allclose(_pieces_within(fixed.doors, WIDE), kept, atol=1e-6)
+    assert all(_doorway_open(fixed, d) for d in fixed.doors)
+    assert any(np.array_equal(w, part) for w in fixed.walls)  # the partition stays, ...
+    bare, _ = C.repair(plan(OUTLINES, doors=[WIDE]))
+    untouched = [w for w in bare.walls if not np.allclose(w[:, 0], 4.51)]  # ... and every wall off the door's line
+    assert all(any(np.array_equal(w, v) for v in fixed.walls) for w in untouched)
+    if len(kept) == 1:  # the dropped side keeps its walls: closed
+        assert not _doorway_open(fixed, [[4.51, 1.21], [4.51, 1.51]])
+    again, more = C.repair(fixed)  # the pieces are two doors, not one split door
+    assert more == [] and len(again.doors) == len(kept)
+
+
+def test_fix_splits_a_long_door_across_two_partitions():
+    # A 3 m opening in the right wall of B, at two junctions; the middle piece is 0.3 m.
+    door = [[7.51, 0.6], [7.51, 3.4]]
+    parts = [[[7.511, 2.0], [6.4, 2.0]], [[7.511, 2.3], [6.4, 2.3]]]
+    fp = plan(OUTLINES + parts, doors=[DOOR, door])
+    found = [f for f in errors_of(fp) if "crosses door 1" in f.message]
+    assert [f.fix for f in found] == ["splits the door at it"] * 2
+    fixed, changes = C.repair(fp)
+    assert errors_of(fixed) == []
+    (line,) = [c for c in changes if c.startswith("split")]
+    assert "at walls 8, 9 (partitions ending on its line inside the opening) into 2 pieces" in line
+    assert "dropped (7.510, 2.000)-(7.510, 2.300) (0.300 m): narrower than the 0.5 m minimum door" in line
+    np.testing.assert_array_equal(fixed.doors[0], DOOR)
+    np.testing.assert_allclose(_pieces_within(fixed.doors[1:], door), [(0.0, 1.4), (1.7, 2.8)], atol=1e-6)
+
+
+def test_fix_keeps_the_side_where_the_door_is_when_the_other_is_a_plain_wall():
+    # Gap style: B's left wall has its gap at 1.51-2.41; the door is drawn on over the wall to
+    # 3.0, past a partition at 2.41. The piece over the wall is no door.
+    part = [[4.509, 2.41], [5.8, 2.41]]
+    fp = plan(walls=[TOP, RIGHT, BOTTOM, LEFT] + MID + [part], doors=[[[4.51, 1.51], [4.51, 3.0]]])
+    found = {f.subject: f for f in errors_of(fp)}
+    assert found["wall 5"].fix == "drops the door's piece over it (a plain wall)"
+    assert found["wall 6"].fix == "splits the door at it"
+    fixed, changes = C.repair(fp)
+    assert errors_of(fixed) == [] and not any(c.startswith("cut") for c in changes)
+    assert changes[0].endswith("dropped (4.510, 2.410)-(4.510, 3.000) (0.590 m): over a plain wall, where the rest of "
+                               "the door is a gap")
+    np.testing.assert_allclose(fixed.doors, [DOOR])
+    np.testing.assert_array_equal(fixed.walls, fp.walls)
+
+
+@pytest.mark.parametrize("walls, message", [
+    # A wall straight through the doorway, 0.4 m on both sides: not a junction.
+    ([[[4.11, 1.91], [4.91, 1.91]]], "running through the doorway"),
+    # A partition in the middle of a 0.9 m door: no piece beside it is a door.
+    ([_tee(1.96, 1.2)], "with no piece at least 0.5 m wide beside it"),
+])
+def test_a_junction_no_repair_can_make_safe_stays_an_error(tmp_path, walls, message):
+    fp = plan(OUTLINES + walls, doors=[DOOR])
+    (f,) = [f for f in errors_of(fp) if f.subject == "wall 8"]
+    assert f.fix is None and message in f.message
+    fixed, changes = C.repair(fp)
+    (left,) = errors_of(fixed)  # the same wall (numbered in the repaired plan) still crosses the door
+    assert left.kind == "wall-crosses-door" and message in left.message and left.at == pytest.approx(f.at)
+    assert not any(c.startswith(("split", "dropped")) for c in changes)
+    path, out = tmp_path / "plan.json", tmp_path / "fixed.json"
+    fp.to_json(path)
+    r = _check(path, "--fix", "--out", out)
+    assert r.returncode == 2 and not out.exists() and "[wall-crosses-door]" in r.stderr
+
+
 # The change lines that carry out a finding's fix (any one of them), by kind; {k} the door,
 # {j} the wall or room, {k2} the second door of a split door.
 REPAIR_LINES = {
@@ -381,7 +516,9 @@ REPAIR_LINES = {
     "end-overhang": [r"(snapped|moved|trimmed) door {k}\b"],
     "end-short": [r"(snapped|moved|trimmed) door {k}\b"],
     "covers-wall": [r"removed wall {j} "],
-    "wall-crosses-door": [r"cut door {k}'s gap \(.*\) out of wall {j}$", r"(trimmed|moved) door {k}\b"],
+    "wall-crosses-door": [r"cut door {k}'s gap \(.*\) out of wall {j}$", r"(trimmed|moved) door {k}\b",
+                          r"^dropped wall {j} .* a stub ending on door {k}'s line",
+                          r"^split door {k} .* at walls? (\d+, )*{j}\b"],
     "wall-beside-door": [r"moved door {k} "],
     "room-too-small": [r"dropped room {j} "],
     "room-zero-area": [r"dropped room {j} "],
@@ -401,9 +538,11 @@ def _carried_out(f: C.Finding, changes: list[str], merged_into: dict[int, int]) 
 
 def test_fix_makes_literal_real_plans_valid_and_reports_every_repair(tmp_path, capsys):
     """60 plans as annotation sets convert literally (tests/realplans.py): --fix makes every one
-    valid that has no defect past the safe repairs (at least 57), with a line for each fix the
+    valid that has no defect past the safe repairs (at least 54), with a line for each fix the
     checker announced, nothing changed that no line names, and every doorway open in map.png;
-    the others are refused and left as they were."""
+    the others are refused and left as they were. The T-junctions injected (stubs, partitions,
+    long doors across them) are each repaired: the stub dropped, the door split at the partition
+    into pieces within its span."""
     import re
 
     from cf2loc_jax.floorplan import cli
@@ -411,6 +550,7 @@ def test_fix_makes_literal_real_plans_valid_and_reports_every_repair(tmp_path, c
 
     valid_before = valid_after = refused = 0
     used = set()
+    junctions = {"stubs": 0, "partitions": 0, "long_doors": 0}
     for seed, lit in enumerate(realplans.corpus()):
         path, out = tmp_path / f"plan_{seed:02d}.json", tmp_path / f"fixed_{seed:02d}.json"
         path.write_text(json.dumps(lit.plan))
@@ -444,13 +584,26 @@ def test_fix_makes_literal_real_plans_valid_and_reports_every_repair(tmp_path, c
         assert all(tuple(np.round(w, 6).ravel()) in walls_now for j, w in enumerate(fp.walls) if not named("wall", j))
         gone = {k for c in changes for k in map(int, re.findall(r"^dropped door (\d+) ", c))} | set(merged_into)
         assert gone >= set(lit.stray_doors)
-        ids = [k for k in range(len(fp.doors)) if k not in gone]
+        splits = {int(m[1]): int(m[2]) for c in changes if (m := re.match(r"split door (\d+) .* into (\d+) piece", c))}
+        ids = [k for k in range(len(fp.doors)) if k not in gone for _ in range(splits.get(k, 1))]
         assert len(ids) == len(fixed.doors)
         for k, door in zip(ids, fixed.doors):
             reshaped = any(re.match(rf"(moved|trimmed|snapped) door {k}\b|merged door pieces: door {k} ", c)
                            for c in changes)
-            assert reshaped or np.allclose(door, fp.doors[k]), (seed, k)
+            if k in splits:  # a piece of the door, on its line and within its span, at least 0.5 m wide
+                (lo, hi), = _pieces_within(door[None], fp.doors[k])
+                assert hi - lo >= C.CheckConfig().min_door_m - 1e-6, (seed, k)
+            else:
+                assert reshaped or np.allclose(door, fp.doors[k]), (seed, k)
             assert _doorway_open(fixed, door), (seed, k)
+        # The T-junctions: each stub dropped, each door across a partition split at it.
+        for j, k in lit.stubs:
+            assert any(re.match(rf"dropped wall {j} .* a stub ending on door {k}'s line", c) for c in changes), seed
+        for j, k in lit.partitions:
+            assert any(re.match(rf"split door {k} .* at walls? (\d+, )*{j}\b", c) for c in changes), (seed, j, k)
+        assert set(lit.long_doors) <= {k for _, k in lit.partitions}
+        for name in junctions:
+            junctions[name] += len(getattr(lit, name))
         # Doors drawn off their line or past a corner are repaired, unless they stayed within the tolerance.
         for doors, flags, verbs in ((lit.off_line_doors, r"\[(off-wall-line|wall-beside-door)\b", "moved"),
                                     (lit.overshooting_doors, r"crosses door {k} |\[end-overhang\b", "trimmed|snapped")):
@@ -461,8 +614,10 @@ def test_fix_makes_literal_real_plans_valid_and_reports_every_repair(tmp_path, c
                 assert repaired or not flagged, (seed, k)
         pairs = list(zip(lit.leaves[::2], lit.leaves[1::2]))
         assert all(merged_into.get(b) == a for a, b in pairs), seed
-    assert valid_before == 0 and valid_after >= 57 and valid_after + refused == realplans.CORPUS_SIZE
-    assert used >= {"cut", "closed", "moved", "trimmed", "snapped", "merged", "dropped door", "dropped room"}
+    assert valid_before == 0 and valid_after >= 54 and valid_after + refused == realplans.CORPUS_SIZE
+    assert used >= {"cut", "closed", "moved", "trimmed", "snapped", "merged", "dropped door", "dropped room",
+                    "dropped wall", "split"}
+    assert junctions["stubs"] >= 15 and junctions["partitions"] >= 20 and junctions["long_doors"] >= 10, junctions
 
 
 @pytest.mark.parametrize("target", ["FOLDER", "/proc/fixed.json", "UNDER_FILE"])
