@@ -14,6 +14,7 @@ import yaml
 from cf2loc_jax import localize
 from cf2loc_jax.core import configlib
 from cf2loc_jax.evaluation import evaluate
+from cf2loc_jax.localization import camera
 from cf2loc_jax.localization import localize as localize_work
 from cf2loc_jax.studies import diagnose
 from cf2loc_jax.training import train
@@ -71,6 +72,34 @@ def test_localize_prints_pose_and_writes_picture(trained_run, tiny_dataset, tmp_
     result = json.loads(capsys.readouterr().out)
     assert "pose" in result and result["picture"] == "000_localized.png" and (tmp_path / "000_localized.png").exists()
     assert sorted(os.listdir(tiny_dataset / scene / "imgs")) == images
+
+
+def test_localize_a_folder_goes_on_past_a_broken_photo(trained_run, tiny_dataset, tmp_path, capsys):
+    """A folder of photos on one plan: a JSON line and a picture per readable photo, each the same
+    as that photo localized alone; the broken one is said in one line and counted (exit 2)."""
+    run = trained_run[0]
+    scene = yaml.safe_load((tiny_dataset / "split.yaml").read_text())["test"][0]
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for name in ("000.png", "001.png"):
+        shutil.copy(tiny_dataset / scene / "imgs" / name, folder / name)
+    (folder / "broken.jpg").write_bytes(b"not a jpeg")
+    fmap = str(tiny_dataset / scene / "map.png")
+    with pytest.raises(SystemExit) as e:
+        localize.main([str(folder), fmap, "--checkpoint", str(run), "--resolution", "0.02", "--out",
+                       str(tmp_path / "pics"), "--hfov", "80"])
+    out, err = capsys.readouterr()
+    lines = [json.loads(x) for x in out.splitlines()]
+    assert e.value.code == 2 and [os.path.basename(r["image"]) for r in lines] == ["000.png", "001.png"]
+    assert sorted(os.listdir(tmp_path / "pics")) == ["000_localized.png", "001_localized.png"]
+    errors = [x for x in err.splitlines() if "error" in x]
+    assert len(errors) == 2 and "broken.jpg" in errors[0] and "1 of 3 photos" in errors[1], err
+    assert all(0.0 <= r["confidence"] <= 1.0 and r["hypotheses"] and r["camera"]["converted"] for r in lines)
+    alone = localize_work.localize(str(folder / "001.png"), fmap, str(run), 0.02,
+                                   user=camera.UserCamera(hfov_deg=80.0))
+    assert lines[1]["pose"] == alone["pose"]
+    # training recorded the dataset's camera in the run
+    assert json.loads((run / "camera.json").read_text())["width_px"] == 48
 
 
 def test_bad_input_is_one_line_and_exit_2(trained_run, tiny_dataset, tmp_path, capsys):

@@ -62,6 +62,7 @@ import dataclasses
 import logging
 import math
 import os
+import warnings as warnings_lib
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -314,20 +315,100 @@ def _pixels(im: Image.Image, gray: bool) -> np.ndarray:
     return np.asarray(im.convert("L" if gray else "RGB"), dtype=np.uint8)
 
 
-def read_rgb(path: str | os.PathLike) -> np.ndarray:
-    """Decode a photo to uint8 RGB ``[H, W, 3]`` (PIL ``convert("RGB")``, as official; 16-bit
-    scaled, transparency on white); photos under ``MIN_IMAGE_SIDE_PX`` on a side are refused."""
+def _decode_photo(path: str | os.PathLike, pixels: Callable[[Image.Image], Any]) -> Any:
+    """``pixels(image)`` of a decoded photo; photos under ``MIN_IMAGE_SIDE_PX`` on a side are refused."""
     try:
         with Image.open(path) as im:
             im.load()
             if min(im.size) < MIN_IMAGE_SIDE_PX:
                 raise InputError(f"image is {im.size[0]}x{im.size[1]} px; a photo needs at least "
                                  f"{MIN_IMAGE_SIDE_PX} px on each side", path)
-            return _pixels(im, gray=False)
+            return pixels(im)
     except FileNotFoundError:
         raise InputError("file not found", path) from None
     except (OSError, ValueError, Image.DecompressionBombError, SyntaxError) as e:
         raise InputError(f"cannot decode image ({e})", path) from None
+
+
+def read_rgb(path: str | os.PathLike) -> np.ndarray:
+    """Decode a photo to uint8 RGB ``[H, W, 3]`` as stored (PIL ``convert("RGB")``, as official;
+    16-bit scaled, transparency on white); photos under ``MIN_IMAGE_SIDE_PX`` on a side are refused."""
+    return _decode_photo(path, lambda im: _pixels(im, gray=False))
+
+
+EXIF_ORIENTATION = 0x0112  # IFD0: how the stored pixels must be turned to be shown (1..8)
+EXIF_IFD = 0x8769  # IFD0's pointer to the Exif sub-IFD
+EXIF_FOCAL_35MM = 0xA405  # Exif IFD: FocalLengthIn35mmFilm (mm; 0 = unknown)
+FOCAL_35MM_RANGE = (8.0, 1200.0)  # mm: a fisheye to a long telephoto; outside it the tag is junk
+
+# EXIF orientation -> the turn that shows the stored pixels upright (TIFF 6.0 / EXIF 2.32).
+_ORIENT: dict[int, Callable[[np.ndarray], np.ndarray]] = {
+    1: lambda a: a,
+    2: lambda a: a[:, ::-1],
+    3: lambda a: a[::-1, ::-1],
+    4: lambda a: a[::-1],
+    5: lambda a: a.transpose(1, 0, 2),
+    6: lambda a: np.rot90(a, -1),
+    7: lambda a: np.rot90(a, -1)[::-1],
+    8: lambda a: np.rot90(a, 1),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Photo:
+    """A user's photo as shown: pixels with the EXIF orientation applied, the EXIF 35 mm-equivalent
+    focal length when present and plausible, and the warnings about EXIF that was not."""
+
+    rgb: np.ndarray  # uint8 [H, W, 3]
+    orientation: int  # the EXIF orientation that was applied (1: none)
+    focal_35mm: float | None
+    warnings: tuple[str, ...]
+
+
+def _exif_fields(im: Image.Image) -> tuple[int, float | None, list[str]]:
+    """``(orientation, focal_35mm, warnings)`` from the image's raw EXIF (Pillow's TIFF reader:
+    both byte orders)."""
+    warnings: list[str] = []
+    try:
+        with warnings_lib.catch_warnings(record=True) as caught:  # Pillow warns of damage it skips
+            warnings_lib.simplefilter("always")
+            exif = Image.Exif()
+            exif.load(im.info.get("exif", b""))  # parsed here, so that its warnings are caught here
+            raw_orient = exif.get(EXIF_ORIENTATION, 1)
+            raw_focal = exif.get_ifd(EXIF_IFD).get(EXIF_FOCAL_35MM)
+    except Exception as e:  # noqa: BLE001  Pillow raises many kinds on a damaged APP1 segment
+        return 1, None, [f"unreadable EXIF ({type(e).__name__}: {e}); read as if it had none"]
+    if caught:
+        return 1, None, [f"unreadable EXIF ({str(caught[0].message).strip()}); read as if it had none"]
+    orientation = raw_orient if isinstance(raw_orient, int) and raw_orient in _ORIENT else 1
+    if orientation != raw_orient:
+        warnings.append(f"EXIF orientation {raw_orient!r} is not one of 1..8; the photo is read as stored")
+    focal = None
+    if raw_focal is not None:
+        try:
+            value = float(raw_focal[0] if isinstance(raw_focal, tuple) else raw_focal)
+        except (TypeError, ValueError, IndexError):
+            value = math.nan
+        lo, hi = FOCAL_35MM_RANGE
+        if lo <= value <= hi:
+            focal = value
+        elif value != 0:  # 0 means unknown (EXIF 2.32)
+            warnings.append(f"EXIF 35 mm-equivalent focal length {raw_focal!r} is outside {lo:g}..{hi:g} mm; ignored")
+    return orientation, focal, warnings
+
+
+def _upright(im: Image.Image) -> Photo:
+    orientation, focal, warnings = _exif_fields(im)
+    rgb = np.ascontiguousarray(_ORIENT[orientation](_pixels(im, gray=False)))
+    return Photo(rgb, orientation, focal, tuple(warnings))
+
+
+def read_photo(path: str | os.PathLike) -> Photo:
+    """Decode a user's photo (:func:`read_rgb`'s rules) upright, with its EXIF camera facts.
+    Datasets are read with :func:`read_rgb` (as stored, as the official loader does)."""
+    with warnings_lib.catch_warnings():  # Pillow's own EXIF warnings at open: _exif_fields says them in one line
+        warnings_lib.simplefilter("ignore", UserWarning)
+        return _decode_photo(path, _upright)
 
 
 def read_map_file(path: str | os.PathLike) -> np.ndarray:
