@@ -148,7 +148,10 @@ class PhotoConverter:
         return cls(read_camera(run_dir, config), experiment.data_config(config), user)
 
     def __call__(self, path: str) -> ModelInput:
-        photo = read_photo(path)
+        return self.convert(read_photo(path))
+
+    def convert(self, photo: Photo) -> ModelInput:
+        """The model's input of a decoded photo (:func:`cf2loc_jax.data.layouts.read_photo`)."""
         notes = [f"warning: {w}" for w in photo.warnings]
         h, w = photo.rgb.shape[:2]
         k_photo, source = camera.photo_intrinsics(w, h, self.user, photo.focal_35mm)
