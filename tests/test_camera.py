@@ -235,3 +235,17 @@ def test_a_photo_without_camera_facts_is_resized_with_a_warning(stub_run):
     told = PhotoConverter.for_run(str(run), user=camera.UserCamera(hfov_deg=60.0))(str(photo))
     assert told.camera["converted"] and told.camera["padded"] > 0.3 and "padded" in told.notes[0]
     assert not (told.image == plain.image).all()
+
+
+def test_the_study_covers_the_issue_cameras_and_stores_its_jpeg_the_camera_way(tmp_path):
+    """studies/cameras.py: its conditions, and its EXIF-rotated JPEG is read back upright."""
+    from cf2loc_jax.studies import cameras as study
+
+    names = [c.name for c in study.conditions(MODEL)]
+    assert names[0] == "own camera" and len(names) == 13
+    assert {c.hfov_deg for c in study.conditions(MODEL)} >= {60.0, 70.0, 90.0, 100.0}
+    path = tmp_path / "stored.jpg"
+    Image.fromarray(np.ascontiguousarray(study.stored_for_orientation(_picture(), study.EXIF_ROTATED))).save(
+        path, "JPEG", quality=100, subsampling=0, exif=study.exif_orientation_bytes(study.EXIF_ROTATED))
+    photo = read_photo(path)
+    assert photo.orientation == 6 and np.abs(photo.rgb.astype(int) - _picture()).mean() < 2.0
