@@ -102,7 +102,7 @@ def test_steps_free_space_and_walls(clean):
         gray = read_map_file(d / "map.png")
         house = H.House.from_dict(json.loads((d / "scene.json").read_text()))
         fp = house.floorplan
-        free = F.room_free_space(gray, polygon_mask(fp.rooms, fp.resolution, *gray.shape))
+        free = F.room_free_space(fp, gray)
         furniture = polygon_mask(list(house.furniture), fp.resolution, *gray.shape)
         steps = np.hypot(*np.diff(poses[:, :2], axis=0).T) * fp.resolution
         assert np.all((steps >= 0.2 - 1e-6) & (steps <= 0.5 + 1e-6)), steps
@@ -380,7 +380,7 @@ def test_check_finds_frames_off_the_free_space_and_steps_through_walls(clean, tm
     gray = read_map_file(d / "map.png")
     house = H.House.from_dict(json.loads((d / "scene.json").read_text()))
     fp = house.floorplan
-    free = F.room_free_space(gray, polygon_mask(fp.rooms, fp.resolution, *gray.shape))
+    free = F.room_free_space(fp, gray)
     poses = _poses(d)
     # A white pixel outside the free space (the margin around the house) for frame 2 ...
     rows, cols = np.nonzero((gray == 255) & ~free)

@@ -393,7 +393,11 @@ def test_cli_writes_a_dataset_and_refuses_to_clobber(tmp_path):
     (["--scenes", "3", "--test-fraction", "1.5"], "[0, 1]"),
     ([], "--scenes is required"),
     (["--scenes", "3", "--image-size", "360"], "image-size"),
-    (["--scenes", "3", "--preset", "huge"], "invalid choice"),
+    (["--scenes", "3", "--preset", "huge"], "unknown preset 'huge'"),
+    (["--scenes", "3", "--preset", "small:3,apartment:0"], "must be > 0"),
+    (["--scenes", "3", "--preset", "small:x"], "must be a number"),
+    (["--scenes", "3", "--preset", "small:1,small:2"], "twice"),
+    (["--scenes", "3", "--preset", "apartment", "--min-rooms", "2"], "min_rooms >= 4"),
     (["--scenes", "3", "--min-rooms", "5", "--max-rooms", "3"], "min_rooms"),
     (["--scenes", "3", "--workers", "0"], "--workers"),
     (["--scenes", "3", "--symmetric-share", "1.5"], "symmetric_share"),
@@ -482,3 +486,88 @@ def test_failed_run_leaves_nothing_behind(tmp_path, monkeypatch):
         W.write_dataset(tmp_path / "x", _spec(scenes=1, views_per_scene=1, val_fraction=0.0, test_fraction=0.0),
                         progress=False)
     assert os.listdir(tmp_path) == []
+
+
+# --------------------------------------------------------------------------- apartments (issue 29)
+
+
+@pytest.fixture(scope="module")
+def apartments():
+    rng = np.random.default_rng(5)
+    return [H.generate_house(rng, H.PRESETS["apartment"]) for _ in range(12)]
+
+
+def _area(poly) -> float:
+    return abs(0.5 * float(np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])))
+
+
+def test_apartments_follow_the_programme(apartments):
+    """A hall, a living room, a kitchen, a bathroom and bedrooms of realistic sizes (interior
+    faces: the programme's centre-line areas less half a wall all round), 40-120 m2."""
+    cfg = H.PRESETS["apartment"]
+    for h in apartments:
+        fp = h.floorplan.validate()
+        labels = list(fp.room_labels)
+        assert cfg.min_rooms <= len(labels) <= cfg.max_rooms
+        assert labels.count("corridor") == 1 and labels.count("living") == 1 and labels.count("kitchen") == 1
+        assert 1 <= labels.count("bathroom") <= 2
+        area = {lab: [] for lab in labels}
+        for poly, lab in zip(fp.rooms, labels):
+            area[lab].append(_area(poly))
+        total = sum(sum(v) for v in area.values())
+        assert 0.8 * cfg.apartment_m2[0] <= total <= cfg.apartment_m2[1], total
+        lo, hi = cfg.living_m2
+        assert 0.7 * lo <= area["living"][0] <= 1.1 * hi
+        for a in area.get("bedroom", []):
+            assert 0.7 * cfg.bedroom_m2[0] <= a <= 1.25 * cfg.bedroom_m2[1], a
+        for a in area["bathroom"]:
+            assert a <= 1.6 * cfg.bath_m2[1], a
+        assert len(fp.doors) >= len(fp.rooms)  # connected, plus the entrance
+    assert any(len(p) > 4 for h in apartments for p in h.floorplan.rooms)  # a room around a closet
+
+
+def test_apartment_entrance_opens_the_hall_to_the_outside(apartments):
+    """The hall's entrance is a door in the outer wall: the white map joins the hall to the
+    border, while the camera's free space (rooms and door passages) stays inside."""
+    for h in apartments:
+        fp = h.floorplan
+        gray = plan_geometry.render_gray(fp)
+        _, comp = cv2.connectedComponents((gray == 255).astype(np.uint8), connectivity=4)
+        hall = fp.rooms[list(fp.room_labels).index("corridor")]
+        hall_px = plan_geometry.polygon_mask([hall], fp.resolution, *gray.shape) & (gray == 255)
+        assert comp[0, 0] in set(comp[hall_px].tolist())  # the outside, reached through the entrance
+        free = F.room_free_space(fp, gray)
+        rooms = plan_geometry.polygon_mask(fp.rooms, fp.resolution, *gray.shape)
+        assert not free[0].any() and not free[:, 0].any() and free[hall_px].all()
+        depth = fp.wall_thickness + 2 * F.DOOR_PASSAGE_MARGIN_M
+        passages = plan_geometry.polygon_mask(plan_geometry.opening_boxes(fp.doors, depth), fp.resolution, *gray.shape)
+        assert not (free & ~rooms & ~passages).any()  # beyond the rooms: door passages only
+        widths = np.hypot(*(fp.doors[:, 1] - fp.doors[:, 0]).T)
+        assert (free & ~rooms).sum() <= np.sum(widths * depth) / fp.resolution**2 * 1.1
+
+
+def test_block_layouts_carve_no_closets():
+    """Closets belong to the apartment layout: a block house is the same with or without them
+    (the quickstart's houses do not change)."""
+    for name in ("small", "default"):
+        cfg = H.PRESETS[name]
+        a = H.generate_house(np.random.default_rng(3), cfg)
+        b = H.generate_house(np.random.default_rng(3), dataclasses.replace(cfg, closets=(0, 0)))
+        assert json.dumps(a.to_dict()) == json.dumps(b.to_dict())
+
+
+def test_a_mixture_draws_each_scene_s_preset_from_its_own_stream():
+    """``house_mix``: scenes of both presets in proportion, the same scene the same house
+    whatever the other scenes are, and a scene drawn from ``small`` the very house a
+    ``small``-only dataset has there (the mixture's draw leaves the scene's stream alone)."""
+    small, apt = H.PRESETS["small"], H.PRESETS["apartment"]
+    mix = _spec(scenes=40, house_mix=((3.0, small), (1.0, apt)))
+    picks = [W.house_config(mix, i) for i in range(40)]
+    assert 4 <= sum(p is apt for p in picks) <= 18
+    assert W.house_config(_spec(scenes=40), 7) is small  # no mixture: the spec's house
+    i = next(k for k, p in enumerate(picks) if p is small)
+    a = H.generate_house(W.scene_rng(mix.seed, i), W.house_config(mix, i))
+    b = H.generate_house(W.scene_rng(mix.seed, i), small)
+    assert json.dumps(a.to_dict()) == json.dumps(b.to_dict())
+    j = next(k for k, p in enumerate(picks) if p is apt)
+    assert W.house_config(_spec(scenes=j + 1, house_mix=mix.house_mix), j) is apt

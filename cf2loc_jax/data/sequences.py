@@ -38,7 +38,6 @@ from cf2loc_jax.core import errors, geometry, validate
 from cf2loc_jax.core.errors import InputError
 from cf2loc_jax.floorplan import plan as floorplan
 from cf2loc_jax.floorplan import rays
-from cf2loc_jax.floorplan.geometry import polygon_mask
 from cf2loc_jax.data.layouts import (
     WALL_GRAY_BELOW, FrameDataset, Layout, Problem, Scene, get_layout, image_size, list_images, pose_problems,
     scan_scene, scan_split,
@@ -287,7 +286,7 @@ def free_space(scene: Scene, gray: np.ndarray) -> np.ndarray:
         if not math.isclose(fp.resolution, scene.resolution):
             fp = fp.with_resolution(scene.resolution)
         if (fp.height_px, fp.width_px) == (h, w):
-            return floorplan.room_free_space(gray, polygon_mask(fp.rooms, fp.resolution, h, w))
+            return floorplan.room_free_space(fp, gray)
     _, comp = cv2.connectedComponents((gray == 255).astype(np.uint8), connectivity=4)
     xy = scene.poses[:, :2]
     at = comp[np.clip(xy[:, 1].astype(int), 0, h - 1), np.clip(xy[:, 0].astype(int), 0, w - 1)]

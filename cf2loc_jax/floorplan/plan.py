@@ -582,13 +582,21 @@ def flood_free_space(gray: np.ndarray, true_px: np.ndarray) -> np.ndarray:
     return np.isin(comp, labels) if labels else gray == 255
 
 
-def room_free_space(gray: np.ndarray, rooms: np.ndarray) -> np.ndarray:
-    """bool ``[H, W]``: the white 4-connected regions of a gray map that hold a pixel of
-    ``rooms`` (bool ``[H, W]``, the plan's room interiors): the rooms and the door passages
-    between them, without the closed strips inside thick walls or the outside of the house."""
+DOOR_PASSAGE_MARGIN_M = 0.05  # a door's passage reaches this far beyond each face of its wall
+
+
+def room_free_space(fp: Floorplan, gray: np.ndarray) -> np.ndarray:
+    """bool ``[H, W]`` where a camera inside the home may stand: the white 4-connected regions
+    of the plan's gray map ``gray`` that hold a pixel of its rooms, kept to the rooms and the
+    door passages between them (each door's box, ``DOOR_PASSAGE_MARGIN_M`` beyond the wall's
+    faces). Neither the closed strips inside thick walls nor the outside of the house, which
+    the white map reaches through an entrance left open in the outer wall (apartments)."""
+    h, w = gray.shape[:2]
+    rooms = polygon_mask(fp.rooms, fp.resolution, h, w)
+    passages = polygon_mask(opening_boxes(fp.doors, fp.wall_thickness + 2 * DOOR_PASSAGE_MARGIN_M), fp.resolution, h, w)
     _, comp = cv2.connectedComponents((gray == 255).astype(np.uint8), connectivity=4)
     labels = np.unique(comp[rooms & (comp > 0)])
-    return np.isin(comp, labels)
+    return np.isin(comp, labels) & (rooms | passages)
 
 
 def camera_free_space(gray: np.ndarray, resolution: float, true_px: np.ndarray,

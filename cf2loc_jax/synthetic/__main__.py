@@ -15,7 +15,7 @@ import math
 import sys
 
 from cf2loc_jax.core import errors
-from cf2loc_jax.synthetic.houses import PRESETS
+from cf2loc_jax.synthetic.houses import PRESETS, HouseConfig
 from cf2loc_jax.synthetic.render import Camera
 from cf2loc_jax.synthetic.trajectories import OdometryNoise, TrajectoryConfig
 from cf2loc_jax.synthetic.writer import (S3D_TEST_FRACTION, S3D_VAL_FRACTION, DatasetSpec, check_out, plan_paths,
@@ -32,8 +32,10 @@ def build_parser() -> errors.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1, help="processes (the output does not depend on it)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="default",
-                   help="house complexity: default (2-12 rooms, issue 2) or small (2-4 rooms, quick datasets)")
+    p.add_argument("--preset", default="default", metavar="NAME[:W],...",
+                   help="house generator preset: default (2-12 rooms, issue 2), small (2-4 rooms, quick datasets) "
+                        "or apartment (a hall from the entrance, 4-9 rooms, 40-120 m2); a mixture as "
+                        "NAME:WEIGHT,... (e.g. small:3,apartment:1), each scene drawing one")
     p.add_argument("--min-rooms", type=int, help="override the preset's minimum number of rooms")
     p.add_argument("--max-rooms", type=int, help="override the preset's maximum number of rooms")
     p.add_argument("--symmetric-share", type=float, help="share of houses made of two symmetric copies")
@@ -79,8 +81,27 @@ def trajectories_from_args(a) -> TrajectoryConfig:
                             kidnap_share=a.kidnap_share, odometry=odometry)
 
 
+def parse_presets(text: str) -> list[tuple[float, str]]:
+    """``--preset``: ``NAME`` or ``NAME:WEIGHT,...`` -> ``[(weight, name), ...]`` (weights > 0)."""
+    out = []
+    for item in text.split(","):
+        name, _, weight = item.strip().partition(":")
+        if name not in PRESETS:
+            raise errors.InputError(f"--preset: unknown preset {name!r} (choose from {', '.join(sorted(PRESETS))})")
+        try:
+            w = float(weight) if weight else 1.0
+        except ValueError:
+            raise errors.InputError(f"--preset: the weight of {name} must be a number, got {weight!r}") from None
+        if not (math.isfinite(w) and w > 0):
+            raise errors.InputError(f"--preset: the weight of {name} must be > 0, got {weight}")
+        out.append((w, name))
+    if len({n for _, n in out}) != len(out):
+        raise errors.InputError(f"--preset names a preset twice: {text}")
+    return out
+
+
 def spec_from_args(a) -> DatasetSpec:
-    house = PRESETS[a.preset]
+    presets = parse_presets(a.preset)
     over = {}
     if a.min_rooms is not None:
         over["min_rooms"] = a.min_rooms
@@ -88,12 +109,10 @@ def spec_from_args(a) -> DatasetSpec:
         over["max_rooms"] = a.max_rooms
     if a.symmetric_share is not None:
         over["symmetric_share"] = a.symmetric_share
-    if a.max_furniture is not None:
-        if a.max_furniture < 0:
-            raise errors.InputError(f"--max-furniture must be >= 0, got {a.max_furniture}")
-        lo = min(house.furniture_per_room[0], a.max_furniture)
-        over["furniture_per_room"] = (lo, a.max_furniture)
-    house = dataclasses.replace(house, **over)
+    if a.max_furniture is not None and a.max_furniture < 0:
+        raise errors.InputError(f"--max-furniture must be >= 0, got {a.max_furniture}")
+    mix = tuple((w, _overridden(PRESETS[name], over, a.max_furniture)) for w, name in presets)
+    house = mix[0][1]
     camera = Camera(height_px=a.image_size[0], width_px=a.image_size[1], fov_deg=a.fov)
     plans = plan_paths(a.floorplan) if a.floorplan else ()
     if a.scenes is None and not plans:
@@ -101,7 +120,14 @@ def spec_from_args(a) -> DatasetSpec:
     return DatasetSpec(scenes=len(plans) if a.scenes is None else a.scenes, views_per_scene=a.views_per_scene,
                        seed=a.seed, camera=camera, house=house, val_fraction=a.val_fraction,
                        test_fraction=a.test_fraction, floorplans=plans,
-                       trajectories=trajectories_from_args(a)).check()
+                       trajectories=trajectories_from_args(a), house_mix=mix if len(mix) > 1 else ()).check()
+
+
+def _overridden(house: HouseConfig, over: dict, max_furniture: int | None) -> HouseConfig:
+    """A preset with the command line's overrides (--min-rooms, ..., --max-furniture)."""
+    if max_furniture is not None:
+        over = dict(over, furniture_per_room=(min(house.furniture_per_room[0], max_furniture), max_furniture))
+    return dataclasses.replace(house, **over)
 
 
 @errors.cli

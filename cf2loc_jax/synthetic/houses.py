@@ -60,6 +60,20 @@ class HouseConfig:
     resolution: float = 0.02  # raster m/px (the S3D map)
     margin_m: float = 0.5
     grid_m: float = 0.1
+    # layout "block": a rectangle cut into rooms (above); "apartment": a hall from the entrance
+    # with the rooms of a home's programme on both sides (:func:`_apartment_layout`)
+    layout: str = "block"
+    living_m2: Range = (15.0, 35.0)
+    bedroom_m2: Range = (9.0, 16.0)
+    kitchen_m2: Range = (6.0, 12.0)
+    bath_m2: Range = (3.5, 6.0)
+    second_bath_from: int = 7  # rooms besides the hall from which a second bathroom replaces a bedroom
+    apartment_m2: Range = (40.0, 120.0)  # the whole home, hall included
+    side_depth_m: Range = (3.0, 5.5)  # depth of the rooms on each side of the hall
+    closets: tuple[int, int] = (0, 3)  # closets per apartment (corner boxes of rooms, not rooms)
+    closet_side_m: Range = (0.6, 1.3)
+    closet_max_m2: float = 1.9
+    entrance_prob: float = 0.0  # the hall's end has an entrance door (an opening to the outside)
 
     def check(self) -> "HouseConfig":
         """Raise :class:`InputError` for values the generator cannot honour."""
@@ -75,7 +89,16 @@ class HouseConfig:
             raise InputError(f"furniture_per_room must be 0 <= lo <= hi, got {lo}..{hi}")
         if not (self.resolution > 0 and self.grid_m >= self.resolution):
             raise InputError("resolution must be > 0 and no larger than grid_m")
+        if self.layout not in LAYOUTS:
+            raise InputError(f"unknown layout {self.layout!r} (choose from {', '.join(LAYOUTS)})")
+        if self.layout == "apartment" and self.min_rooms < 4:
+            raise InputError(f"an apartment needs min_rooms >= 4 (the hall, a living room, kitchen and bath), "
+                             f"got {self.min_rooms}")
         return self
+
+
+LAYOUTS = ("block", "apartment")
+ENTRANCE_TRIES = 4  # door widths drawn per outside stretch of the hall before the next one
 
 
 PRESETS: dict[str, HouseConfig] = {
@@ -83,6 +106,11 @@ PRESETS: dict[str, HouseConfig] = {
     # Quick datasets for CPU training: small houses, light furniture, same appearance model.
     "small": HouseConfig(min_rooms=2, max_rooms=4, corridor_prob=0.0, cut_corner_prob=0.2,
                          furniture_per_room=(0, 2), room_area_m2=(8.0, 16.0)),
+    # Homes as users bring them (issue 29): a hall from the entrance, 4-10 rooms of realistic
+    # sizes on both sides of it, closets in room corners, 40-120 m2, no symmetric twins.
+    "apartment": HouseConfig(layout="apartment", min_rooms=5, max_rooms=10, symmetric_share=0.0,
+                             corridor_width_m=(1.3, 1.9), extra_door_prob=0.15, entrance_prob=1.0,
+                             furniture_per_room=(0, 2)),
 }
 
 
@@ -191,6 +219,7 @@ class _Layout:
     corridors: set
     width: int
     height: int
+    labels: dict = dataclasses.field(default_factory=dict)  # room id -> label (else drawn at random)
 
 
 def _split_rects(rng, rects: list, k: int, smin: int, smax: int) -> list:
@@ -346,6 +375,125 @@ def _cut_corner(rng, layout: _Layout, door_min: int) -> None:
             return
 
 
+def _programme(rng, k: int, cfg: HouseConfig) -> list[tuple[str, float]]:
+    """The ``k`` rooms besides the hall, ``(label, area m2)``: a living room, a kitchen, one
+    bathroom (two from ``second_bath_from`` rooms), bedrooms for the rest."""
+    baths = 1 + int(k >= cfg.second_bath_from)
+    kinds = ["living", "kitchen"] + ["bathroom"] * baths + ["bedroom"] * max(0, k - 2 - baths)
+    ranges = {"living": cfg.living_m2, "kitchen": cfg.kitchen_m2, "bathroom": cfg.bath_m2, "bedroom": cfg.bedroom_m2}
+    return [(kind, float(rng.uniform(*ranges[kind]))) for kind in kinds[:k]]
+
+
+def _side_slots(rooms: list[tuple[int, float]], length: float, min_w: float) -> list[list[tuple[int, float]]] | None:
+    """Rooms ``(id, area)`` of one side of the hall as slots along it: a slot narrower than
+    ``min_w`` at the side's share of ``length`` takes the next smallest room behind it (the
+    two stacked across the side's depth); ``None`` when no arrangement fits."""
+    slots = [[r] for r in sorted(rooms, key=lambda r: r[1])]
+    total = sum(a for _, a in rooms)
+    while len(slots) > 1:
+        widths = [length * sum(a for _, a in sl) / total for sl in slots]
+        narrow = [i for i, (w, sl) in enumerate(zip(widths, slots)) if w < min_w and len(sl) == 1]
+        if not narrow:
+            break
+        i = narrow[0]
+        j = min((j for j in range(len(slots)) if j != i and len(slots[j]) == 1), key=lambda j: widths[j], default=None)
+        if j is None:
+            return None
+        slots[i] = slots[i] + slots.pop(j)
+    widths = [length * sum(a for _, a in sl) / total for sl in slots]
+    return slots if min(widths) >= min_w * 0.999 else None
+
+
+def _apartment_layout(rng, n_rooms: int, cfg: HouseConfig) -> _Layout | None:
+    """A hall (the corridor) along the block with the programme's rooms on both sides, the
+    sides' rooms in slots of widths proportional to their areas (two small ones stacked in a
+    slot), closets carved out of room corners away from the hall. ``None``: draw again."""
+    g = cfg.grid_m
+    rooms = _programme(rng, n_rooms - 1, cfg)
+    hall_w = rng.uniform(*cfg.corridor_width_m)
+    sides: list[list[tuple[int, float]]] = [[], []]
+    for rid, (_, area) in sorted(enumerate(rooms), key=lambda r: -r[1][1]):  # largest first, to the emptier side
+        load = [sum(a for _, a in sd) for sd in sides]
+        sides[int(load[1] < load[0]) if load[0] != load[1] else int(rng.integers(2))].append((rid, area))
+    if not sides[1]:
+        sides = [sides[0][1:], sides[0][:1]]
+    depth = [rng.uniform(*cfg.side_depth_m) for _ in sides]
+    length = float(np.mean([sum(a for _, a in sd) / d for sd, d in zip(sides, depth)]))
+    depth = [sum(a for _, a in sd) / length for sd in sides]  # both sides as long as the hall
+    total = length * (sum(depth) + hall_w)
+    if not (cfg.apartment_m2[0] <= total <= cfg.apartment_m2[1]) or not all(
+            cfg.side_depth_m[0] * 0.8 <= d <= cfg.side_depth_m[1] * 1.25 for d in depth):
+        return None
+    L = int(round(length / g))
+    d_grid = [int(round(d / g)) for d in depth]
+    hw = int(round(hall_w / g))
+    smin = int(math.ceil(cfg.room_side_m[0] / g))
+    rects, owner = [], []
+    for side, (sd, d) in enumerate(zip(sides, d_grid)):
+        slots = _side_slots(sd, L, smin)
+        if slots is None:
+            return None
+        slots = [slots[i] for i in rng.permutation(len(slots))]
+        area = sum(a for _, a in sd)
+        y_hall, y_far = (d, 0) if side == 0 else (d_grid[0] + hw, d_grid[0] + hw + d)
+        x = 0
+        for k, slot in enumerate(slots):
+            x1 = L if k == len(slots) - 1 else x + int(round(L * sum(a for _, a in slot) / area))
+            if len(slot) == 1:
+                parts = [(slot[0][0], y_hall, y_far)]
+            else:  # the larger room by the hall, the smaller one behind it
+                (big, ab), (small, a_s) = sorted(slot, key=lambda r: -r[1])
+                y_mid = y_hall + int(round((y_far - y_hall) * ab / (ab + a_s)))
+                parts = [(big, y_hall, y_mid), (small, y_mid, y_far)]
+            for rid, ya, yb in parts:
+                if abs(yb - ya) < smin * 0.6:
+                    return None
+                rects.append((x, min(ya, yb), x1, max(ya, yb)))
+                owner.append(rid)
+            x = x1
+    hall = len(rooms)
+    rects.append((0, d_grid[0], L, d_grid[0] + hw))
+    owner.append(hall)
+    layout = _Layout(np.array(rects, dtype=np.int64), np.array(owner), {hall}, L, d_grid[0] + hw + d_grid[1],
+                     labels={**{i: lab for i, (lab, _) in enumerate(rooms)}, hall: "corridor"})
+    for _ in range(int(rng.integers(cfg.closets[0], cfg.closets[1] + 1))):
+        _carve_closet(rng, layout, cfg)
+    return layout
+
+
+def _carve_closet(rng, layout: _Layout, cfg: HouseConfig) -> None:
+    """A closet (not a room) in a corner of a one-rectangle room, on the side away from the
+    hall: the room becomes an L around it (two rectangles of the same room)."""
+    g = cfg.grid_m
+    single = [i for i in range(len(layout.rects)) if layout.room[i] not in layout.corridors
+              and np.sum(layout.room == layout.room[i]) == 1 and layout.labels.get(int(layout.room[i])) != "bathroom"]
+    if not single:
+        return
+    i = single[int(rng.integers(len(single)))]
+    x0, y0, x1, y1 = (int(v) for v in layout.rects[i])
+    hall = layout.rects[next(iter(layout.corridors)) == layout.room][0]
+    far_top = y1 <= hall[1]  # rooms above the hall have their far side at y0
+    for _ in range(10):
+        bw, bd = (int(round(rng.uniform(*cfg.closet_side_m) / g)) for _ in range(2))
+        if bw * bd * g * g <= cfg.closet_max_m2:
+            break
+    else:
+        return
+    smin = int(math.ceil(cfg.room_side_m[0] / g))
+    if x1 - x0 - bw < smin or y1 - y0 - bd < smin:
+        return
+    left = bool(rng.random() < 0.5)
+    bx0, bx1 = (x0, x0 + bw) if left else (x1 - bw, x1)
+    by0, by1 = (y0, y0 + bd) if far_top else (y1 - bd, y1)
+    beside = (bx1, by0, x1, by1) if left else (x0, by0, bx0, by1)  # the strip beside the closet
+    rest = (x0, by1, x1, y1) if far_top else (x0, y0, x1, by0)
+    rid = layout.room[i]
+    keep = np.arange(len(layout.rects)) != i
+    layout.rects = np.concatenate([layout.rects[keep], np.array([beside, rest], dtype=np.int64)])
+    layout.room = np.concatenate([layout.room[keep], [rid, rid]])
+    layout.corridors = set(layout.corridors)
+
+
 def _transform_rects(rects: np.ndarray, kind: str, w: int, h: int) -> np.ndarray:
     x0, y0, x1, y1 = rects.T
     if kind == "rot180":
@@ -472,6 +620,19 @@ def _exterior_pieces(layout: _Layout) -> list[tuple[int, int, int, int, int]]:
             if hi > pos:
                 out.append((i, axis, line, pos, hi))
     return out
+
+
+def _entrance(rng, layout: _Layout, pieces, cfg: HouseConfig, t: float):
+    """``(piece, door segment)`` of an entrance on an outside stretch of the hall, an end of
+    it first (a hall from the entrance); ``None`` where no door fits."""
+    hall = [p for p in pieces if layout.room[p[0]] in layout.corridors]
+    ends = [p for p in hall if p[1] == 0]
+    for piece in ends + [p for p in hall if p[1] != 0]:
+        for _ in range(ENTRANCE_TRIES):  # door widths are drawn: a narrower one may fit
+            seg = _door_on(rng, piece[1:], cfg, t, lambda s: s)
+            if seg is not None:
+                return piece, seg
+    return None
 
 
 def _windows_on(rng, pieces, cfg: HouseConfig, t: float, to_m) -> list[np.ndarray]:
@@ -651,7 +812,12 @@ def _try_house(rng: np.random.Generator, cfg: HouseConfig) -> House | None:
     kind = "none"
     if n >= 2 and rng.random() < cfg.symmetric_share:
         kind = str(cfg.symmetry_kinds[int(rng.integers(len(cfg.symmetry_kinds)))])
-    base = _block_layout(rng, max(1, n // 2) if kind != "none" else n, cfg, kind == "rot180", door_min)
+    if cfg.layout == "apartment":
+        base = _apartment_layout(rng, n, cfg)
+        if base is None:
+            return None
+    else:
+        base = _block_layout(rng, max(1, n // 2) if kind != "none" else n, cfg, kind == "rot180", door_min)
     w, h = base.width, base.height
     origin = cfg.margin_m
     to_m = lambda pts: np.asarray(pts, dtype=np.float64) + origin  # noqa: E731  (grid metres -> raster frame)
@@ -715,6 +881,12 @@ def _try_house(rng: np.random.Generator, cfg: HouseConfig) -> House | None:
     # Windows on the outside, generated on the base and copied in symmetric houses.
     ext = _exterior_pieces(layout)
     ext_base = [p for p in ext if p[0] < n_base_rects]
+    if cfg.entrance_prob > 0 and rng.random() < cfg.entrance_prob:
+        entrance = _entrance(rng, layout, ext_base, cfg, t)
+        if entrance is None:
+            return None  # no door fits the hall's outside: draw again
+        doors.append(to_m(entrance[1]))
+        ext_base = [p for p in ext_base if p != entrance[0]]
     windows = _windows_on(rng, ext_base, cfg, t, lambda s: s)
     if kind != "none":
         windows += [_transform_points(s, kind, w * g, h * g) for s in windows]
@@ -729,7 +901,10 @@ def _try_house(rng: np.random.Generator, cfg: HouseConfig) -> House | None:
         if outline is None:
             return None
         polys.append(inset_rectilinear(to_m(outline), t / 2))
-        labels.append("corridor" if rid in layout.corridors else ROOM_LABELS[int(rng.integers(len(ROOM_LABELS)))])
+        label = layout.labels.get(int(rid))
+        if label is None:
+            label = "corridor" if rid in layout.corridors else ROOM_LABELS[int(rng.integers(len(ROOM_LABELS)))]
+        labels.append(label)
     walls = np.concatenate([np.stack([p, np.roll(p, -1, 0)], 1) for p in polys])
     fp = Floorplan.fit(walls, polys, res, cfg.margin_m, doors=np.asarray(doors).reshape(-1, 2, 2),
                        windows=np.asarray(windows).reshape(-1, 2, 2), room_labels=tuple(labels),

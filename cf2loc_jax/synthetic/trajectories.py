@@ -2,8 +2,9 @@
 
 A walk is what a person carrying a phone (or a robot) records on the way through a flat:
 
-1. **Free space.** The walkable raster is the white map reachable from the rooms (the rooms and
-   the door passages, :func:`cf2loc_jax.floorplan.plan.room_free_space`); distance transforms give
+1. **Free space.** The walkable raster is the rooms and the door passages between them
+   (:func:`cf2loc_jax.floorplan.plan.room_free_space`: never the outside of a plan whose
+   entrance is an opening in its outer wall); distance transforms give
    every map pixel's clearance to the walls and to the furniture. A coarse grid
    (``TrajectoryConfig.grid_m``) keeps the cells whose centre lies ``wall_clearance_m`` from the
    walls and ``furniture_clearance_m`` from the furniture; walks stay in its largest connected part.
@@ -168,8 +169,7 @@ class WalkSpace:
         self.cfg = cfg
         self.res = fp.resolution
         h, w = fp.height_px, fp.width_px
-        rooms = polygon_mask(fp.rooms, fp.resolution, h, w)
-        walkable = room_free_space(render_gray(fp), rooms)
+        walkable = room_free_space(fp, render_gray(fp))
         d_wall = cv2.distanceTransform(walkable.astype(np.uint8), cv2.DIST_L2, 5) * fp.resolution
         if len(house.furniture):
             furn = polygon_mask(list(house.furniture), fp.resolution, h, w)

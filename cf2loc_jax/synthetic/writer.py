@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 import multiprocessing as mp
 import os
 import shutil
@@ -81,6 +82,9 @@ class DatasetSpec:
     test_fraction: float = S3D_TEST_FRACTION
     floorplans: tuple[str, ...] = ()  # user floorplan JSONs: scene i is floorplans[i]
     trajectories: TrajectoryConfig = TrajectoryConfig()  # camera walks (walks=0: none)
+    # A mixture of house configs ``((weight, config), ...)``: each scene draws one by weight from
+    # a stream of its own (:func:`house_config`); empty: ``house`` for every scene.
+    house_mix: tuple[tuple[float, HouseConfig], ...] = ()
 
     def check(self) -> "DatasetSpec":
         if self.scenes < 1:
@@ -113,6 +117,10 @@ class DatasetSpec:
                              "(plans) or set those fractions to 0 (e.g. --val-fraction 0 --test-fraction 1 "
                              "for a test set)")
         self.house.check()
+        for w, cfg in self.house_mix:
+            if not (math.isfinite(w) and w > 0):
+                raise InputError(f"--preset weights must be > 0, got {w:g}")
+            cfg.check()
         self.trajectories.check()
         if self.trajectories.walks and not any(splits[k] for k in self.trajectories.splits):
             raise InputError(f"--trajectory-splits {','.join(self.trajectories.splits)} hold no scene")
@@ -124,6 +132,8 @@ class DatasetSpec:
         d = dataclasses.asdict(self)
         if not self.trajectories.walks:
             del d["trajectories"]
+        if not self.house_mix:
+            del d["house_mix"]
         return d
 
 
@@ -144,6 +154,19 @@ def scene_name(i: int) -> str:
 
 def scene_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,)))
+
+
+MIX_STREAM = 29  # the spawn key of the mixture's draw: the scene's own stream is left as it was
+
+
+def house_config(spec: DatasetSpec, index: int) -> HouseConfig:
+    """The house config of scene ``index``: ``spec.house``, or one of ``spec.house_mix`` drawn by
+    weight from a stream of its own (the houses of a one-config dataset do not change)."""
+    if not spec.house_mix:
+        return spec.house
+    weights = np.array([w for w, _ in spec.house_mix], np.float64)
+    rng = np.random.default_rng(np.random.SeedSequence(spec.seed, spawn_key=(index, MIX_STREAM)))
+    return spec.house_mix[int(rng.choice(len(weights), p=weights / weights.sum()))][1]
 
 
 @functools.lru_cache(maxsize=PLAN_CACHE_SIZE)
@@ -199,7 +222,7 @@ def _build_scene(spec: DatasetSpec, index: int):
     """:func:`make_scene` plus the compiled geometry (which the walks reuse)."""
     rng = scene_rng(spec.seed, index)
     if not spec.floorplans:
-        house = generate_house(rng, spec.house)
+        house = generate_house(rng, house_config(spec, index))
     else:
         fp = user_floorplan(spec.floorplans[index]).with_resolution(spec.house.resolution)  # map.png's m/px
         house = house_from_floorplan(fp, int(rng.integers(2**31)), spec.house)

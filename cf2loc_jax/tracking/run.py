@@ -21,7 +21,6 @@ from cf2loc_jax.data.pipeline import stage1_loader
 from cf2loc_jax.data.sequences import Sequence, SequenceDataset
 from cf2loc_jax.data.transforms import refiner_source
 from cf2loc_jax.evaluation import raymatch
-from cf2loc_jax.floorplan import geometry as plan_geometry
 from cf2loc_jax.floorplan import plan as floorplan
 from cf2loc_jax.localization.inference import LoadedRun, SamplerConfig
 from cf2loc_jax.models import experiment
@@ -76,7 +75,7 @@ def free_space(gray: np.ndarray, scene_dir: str, resolution: float) -> np.ndarra
         fp = floorplan.Floorplan.from_json(plan, validate=False)
         fp = fp if math.isclose(fp.resolution, resolution) else fp.with_resolution(resolution)
         if (fp.height_px, fp.width_px) == gray.shape:
-            return floorplan.room_free_space(gray, plan_geometry.polygon_mask(fp.rooms, fp.resolution, *gray.shape))
+            return floorplan.room_free_space(fp, gray)
     flood = (gray == 255).astype(np.uint8)
     h, w = gray.shape
     mask = np.zeros((h + 2, w + 2), np.uint8)
