@@ -537,7 +537,7 @@ def _carried_out(f: C.Finding, changes: list[str], merged_into: dict[int, int]) 
 
 
 def test_fix_makes_literal_real_plans_valid_and_reports_every_repair(tmp_path, capsys):
-    """60 plans as annotation sets convert literally (tests/realplans.py): --fix makes every one
+    """60 plans as annotation sets convert literally (cf2loc_jax/synthetic/literal.py): --fix makes every one
     valid that has no defect past the safe repairs (at least 54), with a line for each fix the
     checker announced, nothing changed that no line names, and every doorway open in map.png;
     the others are refused and left as they were. The T-junctions injected (stubs, partitions,
@@ -546,7 +546,7 @@ def test_fix_makes_literal_real_plans_valid_and_reports_every_repair(tmp_path, c
     import re
 
     from cf2loc_jax.floorplan import cli
-    from tests import realplans
+    from cf2loc_jax.synthetic import literal as realplans
 
     valid_before = valid_after = refused = 0
     used = set()
@@ -639,3 +639,25 @@ def test_cli_fix_out_that_cannot_be_written_is_one_line(tmp_path, capsys, target
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and "--out" in err[0] and "Traceback" not in err[0], err
     assert path.read_bytes() == before and os.path.isdir(tmp_path / "folder")
+
+
+def test_literal_plans_command_writes_repaired_plans(tmp_path):
+    """``python -m cf2loc_jax.synthetic.literal --fix``: every written plan valid, the unfixable
+    ones left out and counted; without --fix the literal plans as drawn; a used folder refused."""
+    from cf2loc_jax.synthetic import literal
+
+    out = tmp_path / "plans"
+    r = subprocess.run([sys.executable, "-m", "cf2loc_jax.synthetic.literal", "--out", str(out), "--plans", "24",
+                        "--fix"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    names = sorted(os.listdir(out))
+    unfixable = [s for s in range(24) if literal.literal_plan(s).unfixable]
+    assert unfixable and len(names) == 24 - len(unfixable) and f"{len(unfixable)} left out" in r.stdout
+    for name in names:
+        fp = F.Floorplan.from_json(str(out / name), validate=False)
+        assert not [f for f in C.find_problems(fp) if f.severity == C.ERROR], name
+    raw, _ = literal.write_plans(str(tmp_path / "raw"), 3, seed=0)
+    assert raw == 3 and json.loads((tmp_path / "raw" / "plan_0000.json").read_text()) == literal.literal_plan(0).plan
+    r = subprocess.run([sys.executable, "-m", "cf2loc_jax.synthetic.literal", "--out", str(out), "--plans", "2"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "holds files" in r.stderr

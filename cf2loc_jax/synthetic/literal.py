@@ -24,15 +24,28 @@ writes it, with what real annotations are full of:
   beside any wall, or a wall drawn straight through a doorway.
 
 ``Literal`` keeps what was injected, so a test can demand that ``--fix`` reports each repair.
+
+``python -m cf2loc_jax.synthetic.literal --out DIR --plans N [--fix]`` writes such plans (with
+``--fix`` repaired by ``floorplan check --fix``'s rules, the unfixable ones left out): a test
+world of real-looking apartment layouts to render with ``synthetic --floorplan DIR``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+import json
+import os
+import shutil
+import sys
+import tempfile
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
+
+from cf2loc_jax.core import errors, validate
+from cf2loc_jax.floorplan import check as floorplan_check
+from cf2loc_jax.floorplan.plan import Floorplan
 
 CORPUS_SIZE = 60
 MIN_ROOM_AREA_M2 = 1.0  # the checker's default minimum
@@ -534,3 +547,54 @@ def _minus_openings(a: np.ndarray, b: np.ndarray, openings, t: float) -> list[np
 
 def corpus(n: int = CORPUS_SIZE) -> list[Literal]:
     return [literal_plan(seed) for seed in range(n)]
+
+
+def write_plans(out: str, n: int, seed: int = 0, fix: bool = False) -> tuple[int, int]:
+    """Plans ``seed .. seed + n - 1`` as ``out/plan_SSSS.json`` (``fix``: repaired, those no safe
+    repair makes valid left out); the folder appears whole or not at all. ``(written, left out)``."""
+    parent = os.path.dirname(os.path.abspath(out))
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(os.path.abspath(out))}.tmp-", dir=parent)
+    written = skipped = 0
+    try:
+        for s in range(seed, seed + n):
+            plan = literal_plan(s).plan
+            if fix:
+                fp, _ = floorplan_check.repair(Floorplan.from_dict(plan, validate=False))
+                fp = floorplan_check.rounded(fp)
+                if any(f.severity == floorplan_check.ERROR for f in floorplan_check.find_problems(fp)):
+                    skipped += 1
+                    continue
+                plan = fp.to_dict()
+            with open(os.path.join(tmp, f"plan_{s:04d}.json"), "w") as f:
+                json.dump(plan, f)
+            written += 1
+        os.rename(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return written, skipped
+
+
+@errors.cli
+def main(argv: Sequence[str] | None = None) -> int:
+    p = errors.ArgumentParser(prog="python -m cf2loc_jax.synthetic.literal",
+                              description="Write literal real apartment plans (floorplan JSON).")
+    p.add_argument("--out", required=True, help="folder to create (absent or empty)")
+    p.add_argument("--plans", type=int, required=True, help="how many")
+    p.add_argument("--seed", type=int, default=0, help="the first plan's number")
+    p.add_argument("--fix", action="store_true", help="repair them as floorplan check --fix does; drop the unfixable")
+    a = p.parse_args(argv)
+    if a.plans < 1 or a.seed < 0:
+        raise errors.InputError(f"--plans must be >= 1 and --seed >= 0, got {a.plans} and {a.seed}")
+    validate.output_dir(a.out, "--out")
+    if os.path.isdir(a.out) and os.listdir(a.out):
+        raise errors.InputError("--out holds files already: give a new or empty folder", a.out)
+    written, skipped = write_plans(a.out, a.plans, a.seed, a.fix)
+    left = f" ({skipped} left out: no safe repair makes them valid)" if skipped else ""
+    print(f"wrote {written} plans to {a.out}{left}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
