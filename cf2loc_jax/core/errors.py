@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import functools
 import os
+import signal
 import sys
 from typing import Callable, Sequence, TypeVar
 
@@ -50,24 +51,71 @@ class InputErrors(InputError):
         return [str(e) for e in self.errors]
 
 
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for a program stopped by Ctrl-C
+
+_depth = 0  # ``cli`` wrappers on the stack: an inner one (``evaluate`` dispatching) leaves all to the outermost
+
+
 def cli(fn: F) -> F:
-    """Wrap a CLI ``main``: an :class:`InputError` becomes ``error: ...`` on stderr, exit 2."""
+    """Wrap a CLI ``main``: an :class:`InputError` becomes ``error: ...`` on stderr, exit 2; Ctrl-C
+    (``KeyboardInterrupt``) becomes ``interrupted``, exit 130, after the command's own cleanup
+    (``finally`` blocks: temporary files removed, pending checkpoint saves finished) has run."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        global _depth
+        if _depth:
+            return fn(*args, **kwargs)
+        program = sys._getframe(1).f_globals.get("__name__") == "__main__"  # called by the program (``python -m``)
+        _depth += 1
+        unraisable, sys.unraisablehook = sys.unraisablehook, functools.partial(_redeliver_interrupt, sys.unraisablehook)
         try:
             return fn(*args, **kwargs)
         except InputError as e:
             for line in e.lines():
                 print(f"error: {line}", file=sys.stderr)
-            if sys._getframe(1).f_globals.get("__name__") == "__main__":  # called by the program (``python -m``)
+            if program:
                 _silence_stderr_for_shutdown()
             sys.exit(EXIT_BAD_INPUT)
         except KeyboardInterrupt:
+            if program:
+                signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C cannot break the exit
             print("interrupted", file=sys.stderr)
-            sys.exit(130)
+            if program:
+                _exit_now(EXIT_INTERRUPTED)
+            sys.exit(EXIT_INTERRUPTED)
+        finally:
+            _depth -= 1
+            sys.unraisablehook = unraisable
 
     return wrapper  # type: ignore[return-value]
+
+
+def _redeliver_interrupt(fallback: Callable[[sys.UnraisableHookArgs], object],
+                         unraisable: sys.UnraisableHookArgs) -> None:
+    """A Ctrl-C whose ``KeyboardInterrupt`` lands in a garbage-collector callback or a finalizer
+    (JAX's ``_xla_gc_callback`` runs at every collection) is printed as 'Exception ignored' and
+    lost: the command would go on to the end. It is signalled again, to be raised in the command's
+    own code; any other unraisable exception goes to ``fallback`` (the hook there before)."""
+    if issubclass(unraisable.exc_type, KeyboardInterrupt):
+        os.kill(os.getpid(), signal.SIGINT)
+    else:
+        fallback(unraisable)
+
+
+def _exit_now(code: int) -> None:
+    """End the process without the interpreter's shutdown. Ctrl-C during a ``jax.jit`` call leaves
+    its XLA compilation running on XLA's thread pool; the shutdown's garbage collection then frees
+    the CPU client (its devices first, then it joins that pool) under the running compilation,
+    which reads a freed device and crashes (SIGSEGV, exit 139, in most interrupts during a
+    compile). ``atexit`` would do the same (JAX's ``clean_up`` clears the backends). Everything the
+    command writes is already closed by its own cleanup; the standard streams are flushed here."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError, AttributeError):  # closed, or no stream at all
+            pass
+    os._exit(code)
 
 
 def _silence_stderr_for_shutdown() -> None:
