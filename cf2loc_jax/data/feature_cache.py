@@ -51,11 +51,15 @@ def shard_name(index: int) -> str:
 
 def _write_json_atomic(path: str, obj: Any) -> None:
     tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=1, sort_keys=True)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:  # failed or stopped: no half-written manifest is left
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def read_manifest(root: str) -> dict:
@@ -374,11 +378,12 @@ class StoreWriter:
                 os.fsync(f.fileno())
             os.replace(tmp, path)
         except Exception as e:  # a full disk: OSError from Python, array_record's own error from the writer
-            if os.path.exists(tmp):
-                os.remove(tmp)
             why = e.strerror if isinstance(e, OSError) and e.strerror else str(e).splitlines()[0][:120]
             raise InputError(f"could not write a cache shard ({why}); the shards written so far are kept: "
                              "free space and rerun the build to resume", path) from None
+        finally:  # failed or stopped (Ctrl-C): no half-written shard is left
+            if os.path.exists(tmp):
+                os.remove(tmp)
         entry["shards"].append({"file": shard_name(index), "bytes": os.path.getsize(path), "sha256": sha256_file(path),
                                 "frames": [index * self.shard_size, index * self.shard_size + len(data)]})
         entry["complete"] = len(entry["shards"]) == -(-entry["num_frames"] // self.shard_size)

@@ -36,7 +36,7 @@ import ml_collections
 import numpy as np
 from tqdm import tqdm
 
-from cf2loc_jax.core import distributed, runtime, sharding, validate
+from cf2loc_jax.core import distributed, files, runtime, sharding, validate
 from cf2loc_jax.evaluation import figures, metrics
 from cf2loc_jax.models import experiment
 from cf2loc_jax.data.config import DataConfig
@@ -368,16 +368,24 @@ def main(argv: list[str] | None = None) -> None:
     if args.method != "cf2loc":
         if distributed.requested(args):
             p.error(f"--method {args.method} runs in one process (no --multihost)")
-        print(raymatch.evaluate_cli(args, tuple(extra + rest), p.error)[1])
-        print(figures.write_figures(out_dir, args.compare))
+        if not out_dir:
+            p.error(f"--method {args.method} without --checkpoint needs --out")
+        with files.one_generation(out_dir, figures.OUTPUTS) as stage:  # a stopped run leaves the previous one whole
+            report = raymatch.evaluate_cli(args, tuple(extra + rest), p.error, stage)[1]
+            report_figures = figures.write_figures(stage, args.compare)
+        print(report)
+        print(report_figures)
         return
     if not args.checkpoint:
         p.error("--checkpoint is required")
     if args.steps_sweep and distributed.requested(args):
         p.error("--steps-sweep runs in one process (no --multihost)")
     distributed.initialize(args)
-    summary = evaluate(args.checkpoint, args.split, out_dir, tuple(extra + rest), args.batch_size,
-                       args.max_queries, not args.no_progress, args.coarse, args.steps_sweep or (), args.shuffle_photos)
-    if distributed.is_primary():
+    primary = distributed.is_primary()  # the only process that writes
+    with (files.one_generation(out_dir, figures.OUTPUTS) if primary else contextlib.nullcontext(out_dir)) as stage:
+        summary = evaluate(args.checkpoint, args.split, stage, tuple(extra + rest), args.batch_size, args.max_queries,
+                           not args.no_progress, args.coarse, args.steps_sweep or (), args.shuffle_photos)
+        report_figures = figures.write_figures(stage, args.compare, summary.get("steps_sweep")) if primary else ""
+    if primary:
         print(results_markdown(summary, f"{args.split} split"))
-        print(figures.write_figures(out_dir, args.compare, summary.get("steps_sweep")))
+        print(report_figures)

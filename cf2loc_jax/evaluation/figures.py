@@ -34,6 +34,7 @@ PREDICTIONS = "predictions.jsonl"
 RESULTS = "results.md"
 CDF_FILE = "error_cdf.png"
 SWEEP_FILE = "steps_sweep.png"
+OUTPUTS = (PREDICTIONS, "summary.json", CDF_FILE, SWEEP_FILE, RESULTS)  # an evaluation folder, renamed in this order
 DEFAULT_SWEEP = "1,2,5,10,20"  # the paper's Fig. 4
 
 # What a sweep row records (the ``<=`` convention), in the order of the table's columns.

@@ -524,8 +524,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def evaluate_cli(args: argparse.Namespace, overrides: tuple[str, ...],
-                 error: Callable[[str], None]) -> tuple[dict, str]:
-    """``evaluate --method raymatch[_oracle]``: returns the summary and its Markdown."""
+                 error: Callable[[str], None], out_dir: str) -> tuple[dict, str]:
+    """``evaluate --method raymatch[_oracle]``, written to ``out_dir``: returns the summary and its Markdown."""
     from cf2loc_jax.core import configlib
     from cf2loc_jax.models import experiment
     from cf2loc_jax.weights import checkpoints
@@ -547,9 +547,6 @@ def evaluate_cli(args: argparse.Namespace, overrides: tuple[str, ...],
         config = configlib.load(args.config, overrides)
     else:
         config = configlib.apply_overrides(experiment.stage1_base(), overrides)
-    out_dir = args.out or (os.path.join(args.checkpoint, f"eval_{args.split}_{args.method}") if args.checkpoint else None)
-    if not out_dir:
-        error(f"--method {args.method} without --checkpoint needs --out")
     progress = not args.no_progress
     dataset = experiment.open_split(config, args.split, progress)
     limit = args.max_queries or config.eval.max_queries

@@ -108,6 +108,10 @@ def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
     if not ok:
         raise RuntimeError(f"could not encode {path}")
     tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(buf.tobytes())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(buf.tobytes())
+        os.replace(tmp, path)
+    finally:  # stopped while writing (Ctrl-C): no half-written .tmp is left
+        if os.path.exists(tmp):
+            os.unlink(tmp)

@@ -21,7 +21,7 @@ from typing import Any
 import ml_collections
 import numpy as np
 
-from cf2loc_jax.core import configlib, validate
+from cf2loc_jax.core import configlib, files, validate
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
 from cf2loc_jax.data.sequences import open_sequences
 from cf2loc_jax.evaluation import metrics, plots
@@ -37,7 +37,7 @@ LABELS = {CF2LOC: "CF²Loc tracking", HIST_LEARNED: "histogram filter, depth hea
           HIST_ORACLE: "histogram filter, true depth40 (oracle)"}
 GROUPS = ("others", "twins", "all", "kidnapped")  # all = others + twins; kidnapped walks apart
 NO_TRUTH = "without_truth"  # walks without ground truth: tracked, listed, not scored
-OUTPUTS = ("tracks.jsonl", "recall_vs_frame.png", "summary.json", "results.md")  # replaced in this order
+OUTPUTS = ("tracks.jsonl", "recall_vs_frame.png", "summary.json", "results.md")  # renamed into place in this order
 
 
 def hits(t: Tracks, which: str = "pose") -> dict[str, np.ndarray]:
@@ -211,12 +211,15 @@ def _num(v: float) -> float | None:
 
 
 def write_outputs(out_dir: str, tracks: dict[str, Tracks], summary: dict[str, Any], title: str) -> None:
-    """Every output is written beside its final name first (``NAME.part``); then the previous
-    run's outputs are removed and the new ones renamed into place (:data:`OUTPUTS`' order). A run
-    stopped while computing leaves the folder's previous evaluation whole, one stopped while
-    renaming only some of its own files: never files of two runs."""
-    os.makedirs(out_dir, exist_ok=True)
-    part = {name: os.path.join(out_dir, name + ".part") for name in OUTPUTS}
+    """The four outputs, replacing the folder's previous evaluation as one generation
+    (:func:`~cf2loc_jax.core.files.one_generation`: never files of two runs)."""
+    with files.one_generation(out_dir, OUTPUTS) as stage:
+        _write_outputs_in(stage, tracks, summary, title)
+
+
+def _write_outputs_in(stage: str, tracks: dict[str, Tracks], summary: dict[str, Any], title: str) -> None:
+    """:func:`write_outputs`' files, written in the staging folder ``stage``."""
+    path = {name: os.path.join(stage, name) for name in OUTPUTS}
     first = next(iter(tracks.values()))
     series = []
     per_method = summary["methods"]
@@ -233,9 +236,9 @@ def write_outputs(out_dir: str, tracks: dict[str, Tracks], summary: dict[str, An
     group = ("sequences without a symmetric twin" if (~first.symmetric[scored]).any() and first.symmetric[scored].any()
              else "all sequences")
     if series:
-        plots.line_chart(part["recall_vs_frame.png"], series, title=f"{title}: {group}",
+        plots.line_chart(path["recall_vs_frame.png"], series, title=f"{title}: {group}",
                          x_label="frame", y_label="within 1 m + 30° (%)", y_limits=(0, 100), legend_loc="upper left")
-    with open(part["tracks.jsonl"], "w") as f:
+    with open(path["tracks.jsonl"], "w") as f:
         for m, t in tracks.items():
             for i, name in enumerate(t.names):
                 res = float(t.resolution[i])
@@ -246,16 +249,10 @@ def write_outputs(out_dir: str, tracks: dict[str, Tracks], summary: dict[str, An
                         "true_px": [float(v) for v in t.true[i, k]] if np.isfinite(t.true[i, k]).all() else None,
                         "resolution": res, "confidence": _num(t.confidence[i, k]), "num_modes": int(t.num_modes[i, k]),
                         "frame_ms": float(t.frame_ms[i, k])}) + "\n")
-    with open(part["summary.json"], "w") as f:
+    with open(path["summary.json"], "w") as f:
         json.dump(summary, f, indent=1, sort_keys=True)
-    with open(part["results.md"], "w") as f:
+    with open(path["results.md"], "w") as f:
         f.write(results_markdown(per_method, title))
-    for name in OUTPUTS[::-1]:  # the previous run's files go first (its report first): never beside new ones
-        if os.path.exists(os.path.join(out_dir, name)):
-            os.remove(os.path.join(out_dir, name))
-    for name in OUTPUTS:
-        if os.path.exists(part[name]):
-            os.replace(part[name], os.path.join(out_dir, name))
 
 
 def tracker_configs(overrides: tuple[str, ...] = ()) -> tuple[particle.TrackerConfig, histogram.HistogramConfig]:

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 from PIL import Image
 
-from cf2loc_jax.core import validate
+from cf2loc_jax.core import files, validate
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
 from cf2loc_jax.data.sequences import is_sequence_folder, open_sequences
 from cf2loc_jax.evaluation import metrics, viz
@@ -30,6 +30,7 @@ GIF_FRAME_MS = 500
 PICTURE_SIDE_PX = 700  # default longest side of the pictures (the floorplan part)
 MIN_PICTURE_PX, MAX_PICTURE_PX = 64, 2048  # a 16-frame GIF of 2048 px is ~0.3 GB of pictures in memory
 TRUE_COLOR, EST_COLOR = viz.TRUE, viz.PRED
+OUTPUTS = ("poses.jsonl", "trajectory.png", "particles.gif")  # renamed into place in this order
 
 
 def _polyline(img: np.ndarray, poses: np.ndarray, scale: float, color, thickness: int) -> None:
@@ -67,11 +68,9 @@ def animation_frames(map_img: np.ndarray, photos: list[np.ndarray], t: Tracks,
 
 
 def write_gif(path: str, frames: list[np.ndarray]) -> None:
-    """An animated GIF, written through a temporary file."""
-    tmp = path + ".tmp"
+    """An animated GIF (written straight to ``path``: :func:`track_folder` writes in a staging folder)."""
     images = [Image.fromarray(np.asarray(f, np.uint8)) for f in frames]
-    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=GIF_FRAME_MS, loop=0)
-    os.replace(tmp, path)
+    images[0].save(path, format="GIF", save_all=True, append_images=images[1:], duration=GIF_FRAME_MS, loop=0)
 
 
 def records(t: Tracks, threshold: float | None, has_truth: bool) -> list[dict[str, Any]]:
@@ -138,13 +137,11 @@ def track_folder(checkpoint: str, seq_dir: str, out_dir: str, overrides: tuple[s
     except (cv2.error, MemoryError) as e:
         raise InputError(f"--picture-px {side_px}: could not draw the pictures ({str(e).strip().splitlines()[-1][:100]})"
                          "; give a smaller --picture-px", out_dir) from None
-    os.makedirs(out_dir, exist_ok=True)
-    tmp = os.path.join(out_dir, "poses.jsonl.tmp")
-    with open(tmp, "w") as f:
-        f.writelines(json.dumps(r) + "\n" for r in recs)
-    viz.write_png(os.path.join(out_dir, "trajectory.png"), trajectory)
-    write_gif(os.path.join(out_dir, "particles.gif"), frames)
-    os.replace(tmp, os.path.join(out_dir, "poses.jsonl"))
+    with files.one_generation(out_dir, OUTPUTS) as stage:  # a stopped run leaves the previous outputs whole
+        with open(os.path.join(stage, "poses.jsonl"), "w") as f:
+            f.writelines(json.dumps(r) + "\n" for r in recs)
+        viz.write_png(os.path.join(stage, "trajectory.png"), trajectory)
+        write_gif(os.path.join(stage, "particles.gif"), frames)
     return recs
 
 
