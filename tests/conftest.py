@@ -125,3 +125,19 @@ def trained_refiner(trained_run, tmp_path_factory):
     c = tiny_refiner_config(trained_run[0], **{"train.max_steps": 4, "train.eval_every_steps": 2})
     result = train.train_and_evaluate(c, str(run), progress=False)
     return run, c, result
+
+
+@pytest.fixture(scope="session")
+def walks(tmp_path_factory):
+    """Four tiny houses with two five-frame walks in each val and test house, half of them kidnapped."""
+    from cf2loc_jax.synthetic import trajectories as T
+    from cf2loc_jax.synthetic.houses import PRESETS
+    from cf2loc_jax.synthetic.render import Camera
+    from cf2loc_jax.synthetic.writer import DatasetSpec, write_dataset
+
+    root = tmp_path_factory.mktemp("walks") / "data"
+    spec = DatasetSpec(scenes=4, views_per_scene=1, seed=3, camera=Camera(32, 48), house=PRESETS["small"],
+                       val_fraction=0.25, test_fraction=0.25,
+                       trajectories=T.TrajectoryConfig(walks=2, frames=5, splits=("val", "test"), kidnap_share=0.5))
+    write_dataset(root, spec, progress=False)
+    return root / "sequences"

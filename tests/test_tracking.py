@@ -170,22 +170,6 @@ def test_raymatch_likelihood_at_a_corner_is_the_volumes_entry():
     assert float(ll[0, 0]) == pytest.approx(float(vol[r, c, o]), rel=1e-5)
 
 
-@pytest.fixture(scope="module")
-def walks(tmp_path_factory):
-    """Four tiny houses with two five-frame walks in each val and test house, half of them kidnapped."""
-    from cf2loc_jax.synthetic import trajectories as T
-    from cf2loc_jax.synthetic.houses import PRESETS
-    from cf2loc_jax.synthetic.render import Camera
-    from cf2loc_jax.synthetic.writer import DatasetSpec, write_dataset
-
-    root = tmp_path_factory.mktemp("walks") / "data"
-    spec = DatasetSpec(scenes=4, views_per_scene=1, seed=3, camera=Camera(32, 48), house=PRESETS["small"],
-                       val_fraction=0.25, test_fraction=0.25,
-                       trajectories=T.TrajectoryConfig(walks=2, frames=5, splits=("val", "test"), kidnap_share=0.5))
-    write_dataset(root, spec, progress=False)
-    return root / "sequences"
-
-
 def _evaluate(argv):
     from cf2loc_jax import evaluate
 
@@ -412,3 +396,38 @@ def test_walks_of_different_lengths_and_without_truth_evaluate(walks, trained_ru
     monkeypatch.undo()
     left = {p.name for p in out.iterdir() if not p.name.endswith(".part")}
     assert left == {"tracks.jsonl"} and (out / "tracks.jsonl").read_bytes() != b""
+
+
+def test_a_root_without_val_walks_is_scored_without_a_threshold(walks, trained_run, tmp_path, capsys):
+    """A user's own test set (no val split, or an empty one): scored after a one-line warning, and
+    results.md and summary.json say that no threshold was fitted; a val split named on purpose
+    must hold walks (one line, exit 2, before the run is read)."""
+    import json
+    import shutil
+
+    import yaml
+
+    from cf2loc_jax.tracking import evaluate as tev
+
+    root = tmp_path / "seqs"
+    root.mkdir()
+    test = yaml.safe_load((walks / "split.yaml").read_text())["test"]
+    for name in test:
+        shutil.copytree(walks / name, root / name)
+    out = tmp_path / "ev"
+    for splits in ({"test": test}, {"test": test, "val": []}):
+        (root / "split.yaml").write_text(yaml.safe_dump(splits))
+        err = _one_line_error(capsys, _evaluate, ["--sequences", str(root), "--checkpoint", str(tmp_path / "no_run"),
+                                                  "--out", str(out), "--calibrate-on", "val", "--no-progress"])
+        assert "'val'" in err and "no_run" not in err, err
+        assert tev.calibration_split(str(root), "test", None) is None
+        warning = capsys.readouterr().err
+        assert warning.startswith("warning: ") and len(warning.splitlines()) == 1 and "--calibrate-on ''" in warning
+    _evaluate(["--sequences", str(root), "--checkpoint", str(trained_run[0]), "--out", str(out),
+               "--methods", "histogram_raymatch_oracle", "--no-progress"])
+    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: ")]
+    assert len(warnings) == 1 and "scored without a confidence threshold" in warnings[0], warnings
+    settings = json.loads((out / "summary.json").read_text())["settings"]
+    assert settings["calibrated_on"] is None and settings["thresholds"] == {}
+    assert "No confidence calibration" in (out / "results.md").read_text()
+    assert tev.calibration_split(str(root), "test", "") is None and not capsys.readouterr().err  # '' silences it

@@ -8,7 +8,8 @@ reported apart from the others. A walk is a success when its estimate converges 
 30 deg from some frame on to the end) at least :data:`SUCCESS_MIN_FRAMES` frames before its end. The
 confidence threshold is fitted on the validation split's
 sequences (``--calibrate-on val``): the smallest confidence at which at least
-:data:`CONFIDENT_PRECISION` of the validation frames are within 1 m + 30 deg.
+:data:`CONFIDENT_PRECISION` of the validation frames are within 1 m + 30 deg. A root without val
+walks (a user's own test set) is scored without a threshold, with a one-line warning.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import sys
+from pathlib import Path
 from typing import Any
 
 import ml_collections
@@ -23,7 +26,8 @@ import numpy as np
 
 from cf2loc_jax.core import configlib, files, validate
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
-from cf2loc_jax.data.sequences import open_sequences
+from cf2loc_jax.data.layouts import read_splits
+from cf2loc_jax.data.sequences import is_sequence_folder, open_sequences
 from cf2loc_jax.evaluation import metrics, plots
 from cf2loc_jax.localization.inference import load_run
 from cf2loc_jax.tracking import histogram, particle
@@ -37,6 +41,7 @@ LABELS = {CF2LOC: "CF²Loc tracking", HIST_LEARNED: "histogram filter, depth hea
           HIST_ORACLE: "histogram filter, true depth40 (oracle)"}
 GROUPS = ("others", "twins", "all", "kidnapped")  # all = others + twins; kidnapped walks apart
 NO_TRUTH = "without_truth"  # walks without ground truth: tracked, listed, not scored
+DEFAULT_CALIBRATION = "val"  # the split --calibrate-on names unless told otherwise
 OUTPUTS = ("tracks.jsonl", "recall_vs_frame.png", "summary.json", "results.md")  # renamed into place in this order
 
 
@@ -162,9 +167,13 @@ def _frame_columns(n_frames: int) -> list[int]:
     return cols + ([n_frames] if n_frames not in cols else [])
 
 
-def results_markdown(summary: dict[str, Any], title: str) -> str:
-    """The report of :func:`summarize`'s output (methods as keys)."""
+def results_markdown(summary: dict[str, Any], title: str, calibrated_on: str | None = None) -> str:
+    """The report of :func:`summarize`'s output (methods as keys); ``calibrated_on``: the split
+    the confidence thresholds were fitted on (None: not calibrated, said in the report)."""
     lines = [f"# {title}", ""]
+    if calibrated_on is None:
+        lines += ["No confidence calibration: no threshold was fitted (`--calibrate-on SPLIT` names walks to fit it on).",
+                  ""]
     for group in GROUPS:
         first = next(iter(summary.values()))[group]
         if not first.get("sequences"):
@@ -252,7 +261,7 @@ def _write_outputs_in(stage: str, tracks: dict[str, Tracks], summary: dict[str, 
     with open(path["summary.json"], "w") as f:
         json.dump(summary, f, indent=1, sort_keys=True)
     with open(path["results.md"], "w") as f:
-        f.write(results_markdown(per_method, title))
+        f.write(results_markdown(per_method, title, summary["settings"]["calibrated_on"]))
 
 
 def tracker_configs(overrides: tuple[str, ...] = ()) -> tuple[particle.TrackerConfig, histogram.HistogramConfig]:
@@ -287,14 +296,32 @@ def check_arguments(methods: tuple[str, ...], batch_size: int, split: str, calib
         validate.output_dir(raymatch_cache, "--raymatch-cache")
 
 
+def calibration_split(root: str, split: str, calibrate_on: str | None) -> str | None:
+    """The split whose walks fit the confidence threshold: ``calibrate_on`` when given ('': none;
+    a split that does not exist is an error where it is opened); by default (None) ``val``, skipped
+    with a one-line warning where ``root`` has no val walks (a user's own test set) or ``val`` is
+    the split being scored."""
+    if calibrate_on is not None:
+        return calibrate_on or None
+    splits = {} if is_sequence_folder(root) else read_splits(Path(root) / "split.yaml")
+    if split != DEFAULT_CALIBRATION and splits.get(DEFAULT_CALIBRATION):
+        return DEFAULT_CALIBRATION
+    why = "is the split being scored" if split == DEFAULT_CALIBRATION else "has no walks here"
+    print(f"warning: {root}: scored without a confidence threshold, {DEFAULT_CALIBRATION} {why} "
+          "(--calibrate-on SPLIT names the walks to fit it on, --calibrate-on '' silences this)", file=sys.stderr)
+    return None
+
+
 def evaluate_sequences(checkpoint: str, root: str, split: str, out_dir: str, methods: tuple[str, ...] = METHODS,
-                       calibrate_on: str | None = "val", overrides: tuple[str, ...] = (), batch_size: int = 16,
+                       calibrate_on: str | None = None, overrides: tuple[str, ...] = (), batch_size: int = 16,
                        seed: int = 0, raymatch_cache: str | None = None, progress: bool = True) -> dict[str, Any]:
     """Track ``root``'s ``split`` sequences with each method and write the report to ``out_dir``;
-    ``overrides`` are ``--config.tracking.x=y`` / ``--config.histogram.x=y``."""
+    ``overrides`` are ``--config.tracking.x=y`` / ``--config.histogram.x=y``; ``calibrate_on``: see
+    :func:`calibration_split`."""
     check_arguments(methods, batch_size, split, calibrate_on, raymatch_cache)
     cfg, hcfg = tracker_configs(overrides)
     scored = open_sequences(root, split)  # every split is read before any work
+    calibrate_on = calibration_split(root, split, calibrate_on)
     calibration = open_sequences(root, calibrate_on) if calibrate_on else None
     run = load_run(checkpoint)
     thresholds: dict[str, float | None] = {}
@@ -318,7 +345,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--split", default="test")
     p.add_argument("--out", required=True, help="output folder (results.md, summary.json, tracks.jsonl, figure)")
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma list of {', '.join(METHODS)}")
-    p.add_argument("--calibrate-on", default="val", help="split whose sequences fit the confidence threshold ('' = none)")
+    p.add_argument("--calibrate-on", default=None,
+                   help=f"split whose sequences fit the confidence threshold ('' = none; default {DEFAULT_CALIBRATION}, "
+                        "skipped with a warning where the root has no such walks)")
     p.add_argument("--batch-size", type=int, default=16, help="sequences tracked at once")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--raymatch-cache", default=None, help="folder of ray-matching lookup tables (shared with evaluate)")
@@ -330,9 +359,9 @@ def build_parser() -> ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     args, overrides = build_parser().parse_with_overrides(argv)
     methods = tuple(dict.fromkeys(m.strip() for m in args.methods.split(",") if m.strip()))
-    check_arguments(methods, args.batch_size, args.split, args.calibrate_on or None, args.raymatch_cache)
+    check_arguments(methods, args.batch_size, args.split, args.calibrate_on, args.raymatch_cache)
     validate.output_dir(args.out, "--out")
     summary = evaluate_sequences(args.checkpoint, args.sequences, args.split, args.out, methods,
-                                 args.calibrate_on or None, tuple(overrides), args.batch_size, args.seed,
+                                 args.calibrate_on, tuple(overrides), args.batch_size, args.seed,
                                  args.raymatch_cache, not args.no_progress)
-    print(results_markdown(summary["methods"], f"Tracking on {args.split}"))
+    print(results_markdown(summary["methods"], f"Tracking on {args.split}", summary["settings"]["calibrated_on"]))
