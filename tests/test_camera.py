@@ -61,6 +61,18 @@ def test_camera_record_round_trips_and_old_runs_derive_it(tiny_dataset, tmp_path
         record.read_camera(str(tmp_path), config)
 
 
+def test_convert_writes_the_dataset_camera_into_the_run(tmp_path):
+    """A converted official checkpoint records its dataset's camera (ZInD's cut here)."""
+    from cf2loc_jax.models import experiment
+    from cf2loc_jax.weights import convert
+
+    c = experiment.stage1_base()
+    c.dataset.layout, c.dataset.root = "zind", ""
+    convert.write_run_dir(str(tmp_path / "run"), c, {"params": {"w": np.zeros(2, np.float32)}}, {})
+    assert record.read_camera(str(tmp_path / "run"), c) == record.dataset_camera(c)
+    assert json.loads((tmp_path / "run" / record.CAMERA_FILE).read_text())["fy"] == pytest.approx(433.35, abs=0.01)
+
+
 # --------------------------------------------------------------------------- the homography
 
 
