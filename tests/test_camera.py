@@ -236,6 +236,15 @@ def test_bad_camera_flags_are_one_line_exit_2(stub_run, tmp_path, flags, needle,
     assert e.value.code == 2 and len(err) == 1 and needle in err[0], err
 
 
+def test_track_takes_the_camera_flags_and_refuses_bad_ones(tmp_path, capsys):
+    from cf2loc_jax import track
+
+    with pytest.raises(SystemExit) as e:
+        track.main([str(tmp_path / "walk"), "--checkpoint", str(tmp_path / "run"), "--hfov", "0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "--hfov" in err[0]
+
+
 def test_a_photo_without_camera_facts_is_resized_with_a_warning(stub_run):
     run, photo, _ = stub_run
     from cf2loc_jax.localization.localize import PhotoConverter

@@ -8,7 +8,7 @@ import dataclasses
 import functools
 import math
 import time
-from typing import Iterator
+from typing import Callable, Iterator
 
 import cv2
 import jax
@@ -123,8 +123,18 @@ def _timed(fn, *args):
     return out, 1e3 * (time.perf_counter() - t0)
 
 
-def _frames(ds: SequenceDataset, run: LoadedRun, chunk: list[int], batch_size: int) -> Iterator[dict]:
-    """The stage-1 batches of frame 0, 1, ... of the chunk's sequences (rows in chunk order)."""
+PhotoInput = Callable[[str], np.ndarray]  # photo path -> model input (localization.localize.PhotoConverter)
+
+
+def _photo_path(frames, index: int) -> str:
+    s, f = frames.locate(index)
+    return frames.scenes[s].image_paths[f]
+
+
+def _frames(ds: SequenceDataset, run: LoadedRun, chunk: list[int], batch_size: int,
+            photo: PhotoInput | None = None) -> Iterator[dict]:
+    """The stage-1 batches of frame 0, 1, ... of the chunk's sequences (rows in chunk order); with
+    ``photo``, each image is ``photo(path)`` (converted to the model's camera) instead of the resize."""
     seqs = [ds.sequences[i] for i in chunk]
     order = np.stack([s.frame_ids for s in seqs], axis=1).reshape(-1)  # frame-major
     data_cfg = dataclasses.replace(experiment.data_config(run.config), batch_size=len(seqs))
@@ -133,6 +143,8 @@ def _frames(ds: SequenceDataset, run: LoadedRun, chunk: list[int], batch_size: i
             want = order[k * len(seqs):(k + 1) * len(seqs)]
             if not np.array_equal(np.asarray(batch["frame_id"]), want):
                 raise InputError("the frame loader changed the order of a sequence's frames", ds.frames.root)
+            if photo is not None:
+                batch = dict(batch, image=np.stack([photo(_photo_path(ds.frames, int(i))) for i in want]))
             yield batch
             if k + 1 == len(seqs[0].frame_ids):
                 return
@@ -141,9 +153,9 @@ def _frames(ds: SequenceDataset, run: LoadedRun, chunk: list[int], batch_size: i
 def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...], cfg: particle.TrackerConfig,
                   hcfg: histogram.HistogramConfig, batch_size: int = 16, seed: int = 0,
                   raymatch_cache: str | None = None, progress: bool = True,
-                  keep_particles: bool = False) -> dict[str, Tracks]:
+                  keep_particles: bool = False, photo: PhotoInput | None = None) -> dict[str, Tracks]:
     """Track every sequence of ``ds`` with each of ``methods`` (:data:`METHODS`); ``keep_particles``
-    also returns CF2Loc's particles after every frame (for pictures)."""
+    also returns CF2Loc's particles after every frame (for pictures); ``photo``: see :func:`_frames`."""
     unknown = set(methods) - set(METHODS)
     if unknown:
         raise InputError(f"unknown tracking method(s) {sorted(unknown)}; expected some of {', '.join(METHODS)}")
@@ -186,7 +198,7 @@ def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...],
         hfn = _histogram_fn(hcfg)
         state, beliefs = None, {m: None for m in (HIST_LEARNED, HIST_ORACLE)}
         res_b = jnp.full((len(cs),), res, jnp.float32)
-        for k, batch in enumerate(_frames(ds, run, chunk, batch_size)):
+        for k, batch in enumerate(_frames(ds, run, chunk, batch_size, photo)):
             odo_m = None if k == 0 else jnp.asarray(np.stack([s.odometry[k - 1] for s in cs]), jnp.float32)
             if CF2LOC in methods:
                 inputs = particle.FrameInputs(jnp.asarray(batch["image"]), jnp.asarray(batch["floorplan"]),

@@ -4,7 +4,9 @@
 floorplan; poses_map.txt when the truth is known). Writes ``DIR/poses.jsonl`` (per frame: the pose
 in metres and pixels, the estimate before the refiner, the confidence, whether it passes a
 calibrated threshold, the number of modes, the latency), ``DIR/trajectory.png`` (truth and
-estimate over the floorplan) and ``DIR/particles.gif`` (the particles frame by frame).
+estimate over the floorplan) and ``DIR/particles.gif`` (the particles frame by frame). The photos are
+converted to the model's camera as ``localize`` does (``--hfov``, ``--intrinsics``, the EXIF focal
+length, ``--pitch`` / ``--roll``; docs/cameras.md), what it did said once on stderr.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 from typing import Any
 
 import cv2
@@ -22,7 +25,9 @@ from cf2loc_jax.core import files, validate
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
 from cf2loc_jax.data.sequences import is_sequence_folder, open_sequences
 from cf2loc_jax.evaluation import metrics, viz
+from cf2loc_jax.localization import camera
 from cf2loc_jax.localization.inference import load_run
+from cf2loc_jax.localization.localize import PhotoConverter
 from cf2loc_jax.tracking.evaluate import tracker_configs
 from cf2loc_jax.tracking.run import CF2LOC, Tracks, run_sequences
 
@@ -111,8 +116,9 @@ def read_threshold(path: str | None) -> float | None:
 
 def track_folder(checkpoint: str, seq_dir: str, out_dir: str, overrides: tuple[str, ...] = (), seed: int = 0,
                  calibration: str | None = None, progress: bool = True,
-                 side_px: int = PICTURE_SIDE_PX) -> list[dict[str, Any]]:
-    """Track the walk in ``seq_dir`` and write the pose records and pictures to ``out_dir``."""
+                 side_px: int = PICTURE_SIDE_PX, user: camera.UserCamera = camera.NO_CAMERA) -> list[dict[str, Any]]:
+    """Track the walk in ``seq_dir`` and write the pose records and pictures to ``out_dir``; every photo
+    is converted to the model's camera (``user``: the walk's camera, :mod:`cf2loc_jax.localization.camera`)."""
     validate.at_least(side_px, MIN_PICTURE_PX, "--picture-px")
     if side_px > MAX_PICTURE_PX:
         raise InputError(f"--picture-px must be at most {MAX_PICTURE_PX}, got {side_px}")
@@ -122,9 +128,19 @@ def track_folder(checkpoint: str, seq_dir: str, out_dir: str, overrides: tuple[s
         raise InputError("not a walk folder (no odometry.txt); give one walk, e.g. ROOT/<walk> of a sequence root "
                          "(evaluate --sequences ROOT scores a whole split)", seq_dir)
     ds = open_sequences(seq_dir)
+    convert = PhotoConverter.for_run(checkpoint, user=user)  # bad camera flags before the model loads
     run = load_run(checkpoint)
+    notes: dict[str, None] = {}  # what the conversion said, once per distinct line
+
+    def photo(path: str) -> np.ndarray:
+        made = convert(path)
+        notes.update(dict.fromkeys(made.notes))
+        return made.image
+
     t = run_sequences(ds, run, (CF2LOC,), cfg, hcfg, batch_size=1, seed=seed, progress=progress,
-                      keep_particles=True)[CF2LOC]
+                      keep_particles=True, photo=photo)[CF2LOC]
+    for line in notes:
+        print(f"{seq_dir}: {line}", file=sys.stderr)
     has_truth = bool(t.has_truth[0])
     recs = records(t, threshold, has_truth)
     scene = ds.sequences[0].scene_index
@@ -155,6 +171,12 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--picture-px", type=int, default=PICTURE_SIDE_PX, help="longest side of the floorplan in the pictures")
     p.add_argument("--no-progress", action="store_true")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--hfov", type=float, metavar="DEG", help="the photos' horizontal field of view (docs/cameras.md)")
+    g.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
+                   help="the photos' pinhole intrinsics in their pixels (as shown)")
+    p.add_argument("--pitch", type=float, default=0.0, metavar="DEG", help="camera tilt, positive looking down")
+    p.add_argument("--roll", type=float, default=0.0, metavar="DEG", help="camera roll about its viewing axis")
     return p
 
 
@@ -166,7 +188,8 @@ def main(argv: list[str] | None = None) -> None:
     validate.at_least(args.picture_px, MIN_PICTURE_PX, "--picture-px")
     if args.picture_px > MAX_PICTURE_PX:
         raise InputError(f"--picture-px must be at most {MAX_PICTURE_PX}, got {args.picture_px}")
+    user = camera.check_user_camera(args.hfov, args.intrinsics, args.pitch, args.roll)
     recs = track_folder(args.checkpoint, args.sequence, out, tuple(overrides), args.seed, args.calibration,
-                        not args.no_progress, args.picture_px)
+                        not args.no_progress, args.picture_px, user)
     last = recs[-1]
     print(json.dumps({"frames": len(recs), "last": last, "out": out}, indent=1))
