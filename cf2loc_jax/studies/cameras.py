@@ -68,8 +68,8 @@ class Condition:
 
 
 def conditions(model: ModelCamera) -> list[Condition]:
-    """The model's own camera first, then the issue's list. The aspects keep the model's width and
-    80 deg across the long side (3:4 is the 4:3 camera held upright: its hfov is the 4:3 vfov)."""
+    """The model's own camera first, then the issue's list. The aspects keep the model's width and its
+    field of view across the long side (3:4 is the 4:3 camera held upright: its hfov is the 4:3 vfov)."""
     k = model.intrinsics
     w, h, fov = k.width_px, k.height_px, round(k.hfov_deg, 6)
     portrait = math.degrees(2 * math.atan(math.tan(math.radians(fov) / 2) * 3 / 4))
