@@ -91,6 +91,13 @@ def cli(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+def ignore_interrupt() -> None:
+    """A process pool's initializer: Ctrl-C reaches the whole process group, and a worker that
+    raised ``KeyboardInterrupt`` would print its traceback; the parent alone handles it (its
+    ``with Pool`` block stops the workers) and prints the one line."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _redeliver_interrupt(fallback: Callable[[sys.UnraisableHookArgs], object],
                          unraisable: sys.UnraisableHookArgs) -> None:
     """A Ctrl-C whose ``KeyboardInterrupt`` lands in a garbage-collector callback or a finalizer
@@ -109,7 +116,12 @@ def _exit_now(code: int) -> None:
     the CPU client (its devices first, then it joins that pool) under the running compilation,
     which reads a freed device and crashes (SIGSEGV, exit 139, in most interrupts during a
     compile). ``atexit`` would do the same (JAX's ``clean_up`` clears the backends). Everything the
-    command writes is already closed by its own cleanup; the standard streams are flushed here."""
+    command writes is already closed by its own cleanup; here the standard streams are flushed and
+    multiprocessing's own exit step runs (a process pool's workers joined, its semaphores released:
+    else its resource tracker warns of leaked semaphores after ``synthetic --workers N``)."""
+    multiprocessing_util = sys.modules.get("multiprocessing.util")
+    if multiprocessing_util is not None:
+        multiprocessing_util._exit_function()
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()

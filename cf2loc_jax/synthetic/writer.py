@@ -44,7 +44,7 @@ from tqdm import tqdm
 from cf2loc_jax.core import validate
 from cf2loc_jax.data.sequences import ODOMETRY_FILE, ODOMETRY_HEADER, SEQUENCE_FILE, SEQUENCE_FORMAT
 from cf2loc_jax.floorplan import rays
-from cf2loc_jax.core.errors import InputError, InputErrors
+from cf2loc_jax.core.errors import InputError, InputErrors, ignore_interrupt
 from cf2loc_jax.floorplan.plan import Floorplan, render_semantic
 from cf2loc_jax.floorplan.geometry import render_gray
 from cf2loc_jax.synthetic.houses import House, HouseConfig, generate_house, house_from_floorplan
@@ -425,7 +425,7 @@ def write_dataset(out: str | os.PathLike, spec: DatasetSpec, workers: int = 1, o
             # (fast start, and safe when the caller runs threads, e.g. JAX's).
             ctx = mp.get_context("forkserver")
             ctx.set_forkserver_preload(["cf2loc_jax.synthetic.writer"])
-            with ctx.Pool(min(workers, spec.scenes)) as pool:
+            with ctx.Pool(min(workers, spec.scenes), initializer=ignore_interrupt) as pool:
                 for n in pool.imap_unordered(_scene_job, jobs):
                     bar.update(n)
         bar.close()
