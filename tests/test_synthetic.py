@@ -571,3 +571,17 @@ def test_a_mixture_draws_each_scene_s_preset_from_its_own_stream():
     assert json.dumps(a.to_dict()) == json.dumps(b.to_dict())
     j = next(k for k, p in enumerate(picks) if p is apt)
     assert W.house_config(_spec(scenes=j + 1, house_mix=mix.house_mix), j) is apt
+
+
+def test_walks_in_an_apartment_stay_inside_the_home(apartments):
+    """The entrance joins the white map to the outside; a walk still keeps to the rooms and door
+    passages (before, literal plans' walks strolled around the outside of the home)."""
+    from cf2loc_jax.synthetic import trajectories as T
+
+    cfg = T.TrajectoryConfig(frames=24)
+    for i, h in enumerate(apartments[:4]):
+        fp = h.floorplan
+        free = F.room_free_space(fp, plan_geometry.render_gray(fp))
+        walk = T.sample_walk(T.WalkSpace(h, cfg), cfg, False, np.random.default_rng(i))
+        px = np.floor(walk.poses[:, :2]).astype(int)  # map pixels
+        assert free[px[:, 1], px[:, 0]].all()

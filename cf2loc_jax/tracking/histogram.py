@@ -37,7 +37,9 @@ class HistogramConfig:
     """Settings of the histogram filter (config section ``tracking.histogram``)."""
 
     raymatch: raymatch.RayMatchConfig = raymatch.RayMatchConfig()
-    likelihood_weight: float = 1.0  # log-likelihood = weight * F3Loc's -L1 / scale (1: F3Loc's)
+    # log-likelihood = weight * F3Loc's -L1 / scale; 1 is F3Loc's, too flat to accumulate evidence on
+    # apartment walks (docs/tracking.md): 16 chosen from 1, 4, 16, 64 on the literal-plan dev walks
+    likelihood_weight: float = 16.0
     xy_rel: float = 0.1  # motion blur: sigma_xy = xy_rel * |d| + xy_abs_m
     xy_abs_m: float = 0.05
     theta_rel: float = 0.1  # sigma_theta = theta_rel * |dtheta| + theta_abs_deg
