@@ -1,6 +1,7 @@
 """Photos from any camera (issue 30): the run's camera record, the homography to the model's
-camera, the EXIF reader, and the camera flags' bad values (one line, exit 2). No model runs here:
-the flags are checked before one is loaded (the folder mode's test is in test_commands.py)."""
+camera, the EXIF reader, the camera flags' bad values (one line, exit 2), and a walk's camera in its
+sequence.json (track reads it, the flags win). No model runs here: the flags are checked before one
+is loaded (the folder mode's test is in test_commands.py)."""
 
 from __future__ import annotations
 
@@ -270,3 +271,111 @@ def test_the_study_covers_the_issue_cameras_and_stores_its_jpeg_the_camera_way(t
         path, "JPEG", quality=100, subsampling=0, exif=study.exif_orientation_bytes(study.EXIF_ROTATED))
     photo = read_photo(path)
     assert photo.orientation == 6 and np.abs(photo.rgb.astype(int) - _picture()).mean() < 2.0
+
+
+# --------------------------------------------------------------------------- a walk's camera (sequence.json)
+
+
+def _walk(root, camera_: render.Camera):
+    """One three-frame walk of a small house rendered by ``camera_`` (the writer records its hfov)."""
+    from cf2loc_jax.synthetic import trajectories, writer
+    from cf2loc_jax.synthetic.houses import PRESETS
+
+    spec = writer.DatasetSpec(scenes=1, views_per_scene=1, seed=4, camera=camera_, house=PRESETS["small"],
+                              val_fraction=0.0, test_fraction=1.0,
+                              trajectories=trajectories.TrajectoryConfig(walks=1, frames=3, splits=("test",)))
+    writer.write_dataset(root, spec, progress=False)
+    return root / "sequences" / writer.sequence_name(0, 0)
+
+
+@pytest.fixture(scope="module")
+def walk60(tmp_path_factory):
+    """A walk photographed at 60 deg across (the stub run's model: 80 deg, 48 x 32)."""
+    return _walk(tmp_path_factory.mktemp("walk60") / "data", render.Camera(32, 48, fov_deg=60.0))
+
+
+def _first_photo(ds) -> str:
+    return ds.frames.scenes[ds.sequences[0].scene_index].image_paths[0]
+
+
+def test_the_synthetic_writer_records_the_walks_camera(walk60):
+    meta = json.loads((walk60 / "sequence.json").read_text())
+    assert meta["camera"] == {"hfov_deg": 60.0}
+    from cf2loc_jax.data.sequences import open_sequences
+
+    assert open_sequences(walk60).sequences[0].camera.hfov_deg == 60.0
+
+
+def test_track_converts_by_the_walks_camera_and_the_flags_win(stub_run, walk60):
+    from cf2loc_jax.data.sequences import open_sequences
+    from cf2loc_jax.localization.localize import PhotoConverter
+    from cf2loc_jax.tracking import track
+
+    run = str(stub_run[0])
+    ds = open_sequences(walk60)
+    photo = _first_photo(ds)
+    by_json = track.walk_converter(run, ds, None)(photo)
+    by_flag = PhotoConverter.for_run(run, user=camera.UserCamera(hfov_deg=60.0))(photo)
+    np.testing.assert_array_equal(by_json.image, by_flag.image)
+    assert by_json.camera["padded"] > 0.3 and by_json.camera["hfov_deg"] == pytest.approx(60.0)
+    assert len(by_json.notes) == 1 and "(sequence.json camera.hfov_deg)" in by_json.notes[0], by_json.notes
+    flags = camera.check_user_camera(70.0, None, 0.0, 0.0)
+    over = track.walk_converter(run, ds, flags)(photo)
+    np.testing.assert_array_equal(over.image, PhotoConverter.for_run(run, user=flags)(photo).image)
+    assert not np.array_equal(over.image, by_json.image)
+    assert len(over.notes) == 1 and "(--hfov, not sequence.json's camera)" in over.notes[0], over.notes
+
+
+@pytest.mark.parametrize("argv, flagged", [([], False), (["--pitch", "3"], True), (["--hfov", "70"], True)])
+def test_track_hands_the_flags_on_only_when_given(walk60, tmp_path, monkeypatch, argv, flagged):
+    from cf2loc_jax.tracking import track
+
+    seen = []
+    monkeypatch.setattr(track, "track_folder", lambda *a: seen.append(a[-1]) or [{"frame": 0}])
+    track.main([str(walk60), "--checkpoint", "run", "--out", str(tmp_path / "out"), *argv])
+    assert (seen[0] is not None) == flagged and (not flagged or seen[0].told == record.FLAGS)
+
+
+def test_the_models_own_camera_is_the_pipelines_resize(stub_run, tmp_path):
+    """A walk at the model's camera (80 deg) and another size: converted exactly as the pipeline resizes
+    (what evaluate --sequences and training see), no warning; the warp would differ."""
+    from cf2loc_jax.data.sequences import open_sequences
+    from cf2loc_jax.data.transforms import prepare_image
+    from cf2loc_jax.tracking import track
+
+    ds = open_sequences(_walk(tmp_path / "data", render.Camera(40, 60)))
+    convert = track.walk_converter(str(stub_run[0]), ds, None)
+    rgb = read_photo(_first_photo(ds)).rgb
+    made = convert(_first_photo(ds))
+    np.testing.assert_array_equal(made.image, prepare_image(rgb, convert.data))
+    assert len(made.notes) == 1 and "is the model's own camera" in made.notes[0], made.notes  # and no warning
+    in_hw = tuple(convert.data.image_size)
+    conv = camera.conversion(Intrinsics.from_hfov(60, 40, 80.0), convert.model_camera, in_hw, camera.NO_CAMERA)
+    assert conv.resize_only and not np.array_equal(prepare_image(camera.resample(rgb, conv), convert.data), made.image)
+    assert not camera.conversion(Intrinsics.from_hfov(60, 40, 80.5), convert.model_camera, in_hw,
+                                 camera.NO_CAMERA).resize_only
+
+
+@pytest.mark.parametrize("cam, needle", [
+    ({"hfov_deg": 180}, "camera.hfov_deg must be below 180"), ({"hfov_deg": "wide"}, "camera.hfov_deg must be a number"),
+    ({"hfov_deg": True}, "camera.hfov_deg must be a number"), ({"roll_deg": float("nan")}, "camera.roll_deg"),
+    ({"intrinsics": [40, 40, 24]}, "camera.intrinsics must be a list of 4"),
+    ({"intrinsics": [40, 40, 70, 10]}, "camera.intrinsics: the principal point"),  # cx beyond the 48 px photos
+    ({"hfov_deg": 60, "intrinsics": [40, 40, 24, 16]}, "give camera.hfov_deg or camera.intrinsics"),
+    ({"hfov_deg": 30, "pitch_deg": 40}, "cannot be rectified"), ({"fov": 60}, "camera has no key 'fov'"),
+    ([60], "camera must be an object"),
+])
+def test_a_bad_walk_camera_is_one_line_exit_2(stub_run, walk60, tmp_path, capsys, cam, needle):
+    import shutil
+
+    from cf2loc_jax.tracking import track
+
+    walk = tmp_path / walk60.name
+    shutil.copytree(walk60, walk)
+    meta = json.loads((walk / "sequence.json").read_text())
+    (walk / "sequence.json").write_text(json.dumps({**meta, "camera": cam}))
+    with pytest.raises(SystemExit) as e:
+        track.main([str(walk), "--checkpoint", str(stub_run[0]), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and err[0].startswith(f"error: {walk / 'sequence.json'}: "), err
+    assert needle in err[0], err

@@ -85,6 +85,7 @@ def test_layout_split_and_sequence_json(clean):
         meta = json.loads((d / "sequence.json").read_text())
         assert meta["scene"] == w.rsplit("_t", 1)[0] and meta["frames"] == FRAMES and meta["kidnap_frame"] is None
         assert meta["step_m"] == [0.2, 0.5] and meta["odometry_noise"]["trans_rel"] == 0.0
+        assert meta["camera"] == {"hfov_deg": CAMERA.fov_deg}  # the renderer's, for track (docs/cameras.md)
         assert sorted(os.listdir(d / "imgs")) == [f"{i:03d}.png" for i in range(FRAMES)]
         for name in ("poses_map.txt", "depth40.txt", "semantic40.txt"):
             assert len((d / name).read_text().splitlines()) == FRAMES
@@ -327,6 +328,10 @@ BAD = {
     "no map": (lambda d: os.remove(d / "map.png"), "map.png", "map file missing"),
     "pose off the map": (lambda d: _edit_lines(d / "poses_map.txt", lambda ls: ls[:2] + ["99999 10 0 0 0\n"] + ls[3:]), "poses_map.txt", "line 3"),
     "bad kidnap frame": (lambda d: (d / "sequence.json").write_text(json.dumps({"kidnap_frame": 9})), "sequence.json", "kidnap_frame"),
+    "camera hfov 0": (lambda d: _edit_json(d / "sequence.json", camera={"hfov_deg": 0}), "sequence.json", "camera.hfov_deg must be positive"),
+    "camera hfov a string": (lambda d: _edit_json(d / "sequence.json", camera={"hfov_deg": "80"}), "sequence.json", "camera.hfov_deg must be a number"),
+    "camera pitch 90": (lambda d: _edit_json(d / "sequence.json", camera={"hfov_deg": 80, "pitch_deg": 90}), "sequence.json", "camera.pitch_deg"),
+    "camera intrinsics short": (lambda d: _edit_json(d / "sequence.json", camera={"intrinsics": [20, 20]}), "sequence.json", "camera.intrinsics"),
     "symmetry a string": (lambda d: _edit_json(d / "scene.json", symmetry="mirror"), "scene.json", "symmetry must be"),
     "symmetry a list": (lambda d: _edit_json(d / "scene.json", symmetry=["rot180"]), "scene.json", "symmetry must be"),
     "scene.json not JSON": (lambda d: (d / "scene.json").write_text("{"), "scene.json", "not valid JSON"),

@@ -19,6 +19,10 @@ Where the numbers come from (``docs/cameras.md``):
   the scenes' ``metadata.json`` when there), whose pixels are not square
   (:func:`cf2loc_jax.data.zind.perspective_focals`);
 - F3Loc's Gibson: ``F_W = 3 / 8`` (F3Loc ``eval_observation.py``: 106.3 deg), 360x640 assumed.
+
+A user's camera (:class:`UserCamera`) is what they told of their photos' camera: ``localize`` and
+``track``'s flags, or a walk's ``sequence.json`` (:mod:`cf2loc_jax.data.sequences`). It lives here,
+below both, so that the sequence reader and ``data.check`` refuse a bad one by the flags' rules.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import os
 
 import ml_collections
 
+from cf2loc_jax.core import validate
 from cf2loc_jax.core.errors import InputError
 from cf2loc_jax.data import zind
 from cf2loc_jax.floorplan import rays
@@ -167,3 +172,76 @@ def read_camera(run_dir: str, config: ml_collections.ConfigDict) -> ModelCamera:
         return dataset_camera(config)
     with open(path) as f:
         return ModelCamera.from_json(f.read(), path)
+
+
+# --------------------------------------------------------------------------- a user's camera
+
+MAX_PITCH_DEG = 89.0  # beyond this the level view's forward direction is behind the photo
+MAX_ROLL_DEG = 180.0
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraKeys:
+    """Where a user's camera was told and what its values are called there, so that a refusal and
+    the stderr line name them: the command line's flags (``path`` None), or a file's keys."""
+
+    hfov: str = "--hfov"
+    intrinsics: str = "--intrinsics"
+    pitch: str = "--pitch"
+    roll: str = "--roll"
+    path: str | None = None  # the file that holds them
+    over: str | None = None  # a file whose camera these replace (track's flags over sequence.json's)
+
+    def source(self, key: str) -> str:
+        """``key`` as the stderr line names it: the flag, or ``sequence.json camera.hfov_deg``, and
+        the file it replaces."""
+        named = key if self.path is None else f"{os.path.basename(self.path)} {key}"
+        return named if self.over is None else f"{named}, not {os.path.basename(self.over)}'s camera"
+
+
+FLAGS = CameraKeys()
+
+
+@dataclasses.dataclass(frozen=True)
+class UserCamera:
+    """What the user told about the photo's camera: at most one of ``hfov_deg`` and ``intrinsics``
+    (fx, fy, cx, cy in pixels of the photo as shown), its tilt in degrees, and where it was told."""
+
+    hfov_deg: float | None = None
+    intrinsics: tuple[float, float, float, float] | None = None
+    pitch_deg: float = 0.0
+    roll_deg: float = 0.0
+    told: CameraKeys = FLAGS
+
+    @property
+    def tilted(self) -> bool:
+        return self.pitch_deg != 0.0 or self.roll_deg != 0.0
+
+
+NO_CAMERA = UserCamera()  # nothing told: EXIF, else the resize of old
+
+
+def check_user_camera(hfov_deg: float | None, intrinsics: list[float] | None, pitch_deg: float,
+                      roll_deg: float, told: CameraKeys = FLAGS) -> UserCamera:
+    """The values as a :class:`UserCamera`, or one :class:`InputError` line for a bad one (named as
+    ``told`` names it, with its file)."""
+    hfov = k = None
+    try:
+        if hfov_deg is not None and intrinsics is not None:
+            raise InputError(f"give {told.hfov} or {told.intrinsics}, not both")
+        if hfov_deg is not None:
+            hfov = validate.positive(hfov_deg, told.hfov)
+            if hfov >= 180.0:
+                raise InputError(f"{told.hfov} must be below 180 degrees, got {hfov:g}")
+        if intrinsics is not None:
+            k = tuple(validate.finite_all(intrinsics, told.intrinsics))
+            if k[0] <= 0 or k[1] <= 0:
+                raise InputError(f"{told.intrinsics}: the focal lengths FX FY must be positive, got {k[0]:g} {k[1]:g}")
+        pitch, roll = validate.finite(pitch_deg, told.pitch), validate.finite(roll_deg, told.roll)
+        if abs(pitch) > MAX_PITCH_DEG:
+            raise InputError(f"{told.pitch} must lie within +-{MAX_PITCH_DEG:g} degrees, got {pitch:g}")
+        if abs(roll) > MAX_ROLL_DEG:
+            raise InputError(f"{told.roll} must lie within +-{MAX_ROLL_DEG:g} degrees, got {roll:g}")
+    except InputError as e:
+        raise InputError(e.message, told.path) from None
+    return UserCamera(hfov, k, pitch, roll, told)

@@ -9,7 +9,8 @@ the walks, frames in order. A sequence folder is an S3D scene folder plus
   frame (:func:`cf2loc_jax.core.geometry.relative`: x forward, y = forward turned +90 deg in the
   map's pixel frame, theta clockwise on screen), translations in metres;
 * ``sequence.json`` (optional): ``{"scene": house folder, "frames": F, "kidnap_frame": k or
-  null, "odometry_noise": {...}, "step_m": [min, max], "resolution": m/px, ...}``.
+  null, "odometry_noise": {...}, "step_m": [min, max], "resolution": m/px, "camera": {...}, ...}``;
+  ``camera`` is the photos' camera as ``track``'s flags give it (:func:`walk_camera`).
 
 A user's sequence needs only ``imgs/`` (photos in frame order), ``odometry.txt`` and the
 floorplan: ``map.png`` (``resolution`` in ``sequence.json`` when not the layout's 0.02 m/px) or,
@@ -38,6 +39,7 @@ from cf2loc_jax.core import errors, geometry, validate
 from cf2loc_jax.core.errors import InputError
 from cf2loc_jax.floorplan import plan as floorplan
 from cf2loc_jax.floorplan import rays
+from cf2loc_jax.data.camera import CameraKeys, UserCamera, check_user_camera
 from cf2loc_jax.data.layouts import (
     WALL_GRAY_BELOW, FrameDataset, Layout, Problem, Scene, get_layout, image_size, list_images, pose_problems,
     scan_scene, scan_split,
@@ -50,6 +52,8 @@ SEQUENCE_FILE = "sequence.json"
 SEQUENCE_FORMAT = "cf2loc-sequence"  # sequence.json's "format" as the synthetic world writes it
 PLAN_FILE = "floorplan.json"  # a user's vector floorplan, read when the folder has no map.png
 ODOMETRY_COLUMNS = 3
+CAMERA_FIELDS = ("hfov_deg", "intrinsics", "pitch_deg", "roll_deg")  # sequence.json's camera, as UserCamera's
+CAMERA_KEYS = CameraKeys(*(f"camera.{k}" for k in CAMERA_FIELDS))  # what its refusals name (with the file)
 STEP_SAMPLES_PER_PX = 4  # a step is checked against the wall raster at this many points per pixel
 
 
@@ -66,6 +70,7 @@ class Sequence:
     kidnap_frame: int | None  # the frame the camera jumped to, when it did
     house: str  # the house's scene folder name (from sequence.json), "" for a user's sequence
     symmetric: bool = False  # scene.json: the house has a symmetric twin (reported apart)
+    camera: UserCamera | None = None  # sequence.json's camera, when it holds one
 
     def __len__(self) -> int:
         return len(self.frame_ids)
@@ -129,8 +134,12 @@ def read_odometry(path: Path, scene: str) -> tuple[np.ndarray, list[Problem]]:
     return np.array(rows, dtype=np.float64).reshape(-1, ODOMETRY_COLUMNS), problems
 
 
+def _number(v: Any) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float))
+
+
 def _positive_number(v: Any) -> bool:
-    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and v > 0
+    return _number(v) and math.isfinite(v) and v > 0
 
 
 def read_meta(path: Path, scene: str) -> tuple[dict[str, Any], list[Problem]]:
@@ -158,7 +167,35 @@ def meta_problems(meta: dict[str, Any], path: Path, scene: str, frames: int) -> 
         bad.append(f"resolution must be a positive number (m/px), got {meta['resolution']!r}")
     if not isinstance(meta.get("scene", ""), str):
         bad.append(f"scene must be the house's folder name, got {meta['scene']!r}")
+    try:
+        walk_camera(meta, path)
+    except InputError as e:
+        bad.append(e.message)
     return [Problem(scene, str(path), m) for m in bad]
+
+
+def walk_camera(meta: dict[str, Any], path: Path) -> UserCamera | None:
+    """``sequence.json``'s ``camera`` (``None`` when absent): ``{"hfov_deg": D}`` or ``{"intrinsics":
+    [fx, fy, cx, cy]}`` and optional ``pitch_deg``, ``roll_deg``, checked by the rules of ``track``'s
+    flags (:func:`cf2loc_jax.data.camera.check_user_camera`); a bad one raises one line naming the
+    file and the key."""
+    cam = meta.get("camera")
+    if cam is None:
+        return None
+    if not isinstance(cam, dict):
+        raise InputError(f'camera must be an object such as {{"hfov_deg": 66}}, got {cam!r:.60}', path)
+    unknown = sorted(set(cam) - set(CAMERA_FIELDS))
+    if unknown:
+        raise InputError(f"camera has no key {unknown[0]!r:.40} (it takes {', '.join(CAMERA_FIELDS)})", path)
+    k = cam.get("intrinsics")
+    if k is not None and not (isinstance(k, list) and len(k) == 4 and all(_number(v) for v in k)):
+        raise InputError(f"camera.intrinsics must be a list of 4 numbers [fx, fy, cx, cy] (pixels), got {k!r:.60}",
+                         path)
+    for key in ("hfov_deg", "pitch_deg", "roll_deg"):
+        if cam.get(key) is not None and not _number(cam[key]):
+            raise InputError(f"camera.{key} must be a number (degrees), got {cam[key]!r:.60}", path)
+    return check_user_camera(cam.get("hfov_deg"), k, cam.get("pitch_deg") or 0.0, cam.get("roll_deg") or 0.0,
+                             dataclasses.replace(CAMERA_KEYS, path=str(path)))
 
 
 def read_symmetry(path: Path, scene: str) -> tuple[bool, list[Problem]]:
@@ -230,6 +267,10 @@ class ScannedSequence:
     @property
     def kidnap_frame(self) -> int | None:
         return self.meta.get("kidnap_frame")
+
+    @property
+    def camera(self) -> UserCamera | None:
+        return walk_camera(self.meta, Path(self.scene.dir) / SEQUENCE_FILE)
 
 
 def scan_sequence(root: str | os.PathLike, name: str, layout: Layout,
@@ -379,7 +420,8 @@ def open_sequences(
         sequences.append(Sequence(
             name=s.scene.name, scene_index=i, frame_ids=np.arange(start, start + len(s.scene)),
             true_poses=s.scene.poses.copy(), odometry=s.odometry, resolution=s.scene.resolution,
-            kidnap_frame=s.kidnap_frame, house=str(s.meta.get("scene", "")), symmetric=s.symmetric))
+            kidnap_frame=s.kidnap_frame, house=str(s.meta.get("scene", "")), symmetric=s.symmetric,
+            camera=s.camera))
         start += len(s.scene)
     return SequenceDataset(frames=frames, sequences=sequences)
 

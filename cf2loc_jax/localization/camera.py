@@ -11,9 +11,10 @@ flat grey area); where it covers more the rest is cropped. One :class:`Conversio
 says which.
 
 The photo's intrinsics come from ``--intrinsics FX FY CX CY`` (pixels of the photo as shown,
-i.e. after its EXIF orientation), ``--hfov DEG`` (square pixels, centred), or the EXIF
-35 mm-equivalent focal length (over the diagonal of a 36 x 24 mm frame). Without any of them the
-photo is resized to the model's input as before, with a warning.
+i.e. after its EXIF orientation), ``--hfov DEG`` (square pixels, centred), a walk's
+``sequence.json`` ``camera`` (the same values, :class:`cf2loc_jax.data.camera.UserCamera`), or the
+EXIF 35 mm-equivalent focal length (over the diagonal of a 36 x 24 mm frame). Without any of them
+the photo is resized to the model's input as before, with a warning.
 """
 
 from __future__ import annotations
@@ -24,55 +25,14 @@ import math
 import cv2
 import numpy as np
 
-from cf2loc_jax.core import validate
 from cf2loc_jax.core.errors import InputError
-from cf2loc_jax.data.camera import Intrinsics, ModelCamera
+from cf2loc_jax.data.camera import NO_CAMERA as NO_CAMERA, Intrinsics, ModelCamera, UserCamera
+from cf2loc_jax.data.camera import check_user_camera as check_user_camera  # re-exported for the commands' flags
 from cf2loc_jax.synthetic.render import gravity_rotation
 
 FILM_DIAGONAL_MM = math.hypot(36.0, 24.0)  # the 35 mm frame the EXIF equivalent focal length refers to
-MAX_PITCH_DEG = 89.0  # beyond this the level view's forward direction is behind the photo
-MAX_ROLL_DEG = 180.0
 ANTIALIAS_SIGMA = 0.5  # Gaussian sigma per unit of downscaling (in photo pixels) before the warp
 REPORT_PERCENT = 0.5  # padding or cropping below this share (%) is interpolation, not said
-
-
-@dataclasses.dataclass(frozen=True)
-class UserCamera:
-    """What the user told about the photo's camera (flags): at most one of ``hfov_deg`` and
-    ``intrinsics`` (fx, fy, cx, cy in pixels of the photo as shown), and its tilt in degrees."""
-
-    hfov_deg: float | None = None
-    intrinsics: tuple[float, float, float, float] | None = None
-    pitch_deg: float = 0.0
-    roll_deg: float = 0.0
-
-    @property
-    def tilted(self) -> bool:
-        return self.pitch_deg != 0.0 or self.roll_deg != 0.0
-
-
-NO_CAMERA = UserCamera()  # nothing told: EXIF, else the resize of old
-
-
-def check_user_camera(hfov_deg: float | None, intrinsics: list[float] | None, pitch_deg: float,
-                      roll_deg: float) -> UserCamera:
-    """The flags as a :class:`UserCamera`, or one :class:`InputError` line for a bad value."""
-    if hfov_deg is not None and intrinsics is not None:
-        raise InputError("give --hfov or --intrinsics, not both")
-    if hfov_deg is not None:
-        validate.positive(hfov_deg, "--hfov")
-        if hfov_deg >= 180.0:
-            raise InputError(f"--hfov must be below 180 degrees, got {hfov_deg:g}")
-    if intrinsics is not None:
-        fx, fy, _, _ = validate.finite_all(intrinsics, "--intrinsics")
-        if fx <= 0 or fy <= 0:
-            raise InputError(f"--intrinsics: the focal lengths FX FY must be positive, got {fx:g} {fy:g}")
-    pitch, roll = validate.finite(pitch_deg, "--pitch"), validate.finite(roll_deg, "--roll")
-    if abs(pitch) > MAX_PITCH_DEG:
-        raise InputError(f"--pitch must lie within +-{MAX_PITCH_DEG:g} degrees, got {pitch:g}")
-    if abs(roll) > MAX_ROLL_DEG:
-        raise InputError(f"--roll must lie within +-{MAX_ROLL_DEG:g} degrees, got {roll:g}")
-    return UserCamera(hfov_deg, tuple(intrinsics) if intrinsics is not None else None, pitch, roll)
 
 
 def focal35_intrinsics(width_px: int, height_px: int, focal_35mm: float) -> Intrinsics:
@@ -85,14 +45,15 @@ def focal35_intrinsics(width_px: int, height_px: int, focal_35mm: float) -> Intr
 def photo_intrinsics(width_px: int, height_px: int, user: UserCamera,
                      focal_35mm: float | None) -> tuple[Intrinsics | None, str]:
     """The photo's intrinsics and where they came from (flags first, then EXIF), or ``None``."""
+    told = user.told
     if user.intrinsics is not None:
         fx, fy, cx, cy = user.intrinsics
         if not (0.0 <= cx <= width_px - 1 and 0.0 <= cy <= height_px - 1):
-            raise InputError(f"--intrinsics: the principal point ({cx:g}, {cy:g}) lies outside the "
-                             f"{width_px} x {height_px} px photo")
-        return Intrinsics(width_px, height_px, fx, fy, cx, cy), "--intrinsics"
+            raise InputError(f"{told.intrinsics}: the principal point ({cx:g}, {cy:g}) lies outside the "
+                             f"{width_px} x {height_px} px photo", told.path)
+        return Intrinsics(width_px, height_px, fx, fy, cx, cy), told.source(told.intrinsics)
     if user.hfov_deg is not None:
-        return Intrinsics.from_hfov(width_px, height_px, user.hfov_deg), "--hfov"
+        return Intrinsics.from_hfov(width_px, height_px, user.hfov_deg), told.source(told.hfov)
     if focal_35mm is not None:
         return focal35_intrinsics(width_px, height_px, focal_35mm), f"EXIF {focal_35mm:g} mm equivalent"
     return None, ""
@@ -101,13 +62,15 @@ def photo_intrinsics(width_px: int, height_px: int, user: UserCamera,
 @dataclasses.dataclass(frozen=True)
 class Conversion:
     """How one photo maps onto the model's input: the homography (photo px -> input px), which
-    input pixels the photo covers, and the shares padded and cropped."""
+    input pixels the photo covers, the shares padded and cropped, and whether it is only the resize
+    (the model's own camera at another size, level), which is then done as in training."""
 
     homography: np.ndarray  # [3, 3]
     covered: np.ndarray  # bool [h, w] at the model's input size
     padded: float  # share of the model's view the photo does not cover
     cropped: float  # share of the photo outside the model's view
     scale: tuple[float, float]  # photo pixels per input pixel (x, y) at the centre
+    resize_only: bool = False  # the homography is the resize of the photo onto the input
 
     def describe(self, photo: Intrinsics, source: str, model: ModelCamera, user: UserCamera) -> str:
         """The one line said on stderr."""
@@ -117,8 +80,10 @@ class Conversion:
                 if 100 * self.padded >= REPORT_PERCENT else "",
                 f"{100 * self.cropped:.0f} % of the photo cropped" if 100 * self.cropped >= REPORT_PERCENT else ""]
         said = "; ".join(w for w in what if w) or "the photo covers the model's view exactly"
-        return (f"camera {photo.hfov_deg:.1f} x {photo.vfov_deg:.1f} deg ({source}{tilt}) resampled to the model's "
-                f"{k.hfov_deg:.1f} x {k.vfov_deg:.1f} deg level camera: {said}")
+        seen = f"camera {photo.hfov_deg:.1f} x {photo.vfov_deg:.1f} deg ({source}{tilt})"
+        if self.resize_only:
+            return f"{seen} is the model's own camera: resized as in training"
+        return f"{seen} resampled to the model's {k.hfov_deg:.1f} x {k.vfov_deg:.1f} deg level camera: {said}"
 
 
 def _project(h: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -149,16 +114,20 @@ def conversion(photo: Intrinsics, model: ModelCamera, input_hw: tuple[int, int],
     back = np.linalg.inv(hom)
     centre, front = _project(back, np.array([[k_in.cx, k_in.cy]]))
     if not _inside(centre, front, photo.width_px, photo.height_px)[0]:
-        raise InputError(f"--pitch {user.pitch_deg:g} --roll {user.roll_deg:g}: the level view ahead (the model's "
-                         f"image centre) is not in the {photo.hfov_deg:.0f} x {photo.vfov_deg:.0f} deg photo, "
-                         "so it cannot be rectified")
+        told = user.told
+        raise InputError(f"{told.pitch} {user.pitch_deg:g} {told.roll} {user.roll_deg:g}: the level view ahead (the "
+                         f"model's image centre) is not in the {photo.hfov_deg:.0f} x {photo.vfov_deg:.0f} deg photo, "
+                         "so it cannot be rectified", told.path)
     src, front = _project(back, _grid(w, h))
     covered = _inside(src, front, photo.width_px, photo.height_px).reshape(h, w)
     step = max(1, round(max(photo.width_px, photo.height_px) / max(w, h)))  # about one sample per input pixel
     dst, front = _project(hom, _grid(photo.width_px, photo.height_px, step))
     cropped = 1.0 - float(_inside(dst, front, w, h).mean())
     scale = (photo.fx / k_in.fx, photo.fy / k_in.fy)  # photo px per input px at the centre (no tilt)
-    return Conversion(hom, covered, 1.0 - float(covered.mean()), cropped, scale)
+    sx, sy = w / photo.width_px, h / photo.height_px  # the resize's pixel-centre map, as PIL's and the pipeline's
+    resize = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
+    return Conversion(hom, covered, 1.0 - float(covered.mean()), cropped, scale,
+                      bool(np.allclose(hom, resize, rtol=1e-9, atol=1e-9)))
 
 
 def resample(rgb: np.ndarray, conv: Conversion, fill: tuple[int, int, int] = (0, 0, 0)) -> np.ndarray:

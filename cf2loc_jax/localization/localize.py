@@ -43,6 +43,7 @@ from cf2loc_jax.data.camera import Intrinsics, ModelCamera, read_camera
 from cf2loc_jax.data.config import DataConfig
 from cf2loc_jax.data.layouts import (
     IMAGE_SUFFIXES,
+    Photo,
     gray_of,
     image_size,
     read_map_file,
@@ -173,7 +174,8 @@ class PhotoConverter:
         else:
             conv = camera.conversion(k_photo, self.model_camera, (in_h, in_w), self.user)
             notes.append(conv.describe(k_photo, source, self.model_camera, self.user))
-            shown = camera.resample(photo.rgb, conv, mean_colour(self.data))
+            # the model's own camera: the pipeline's resize, exactly as its training photos (and evaluate's)
+            shown = photo.rgb if conv.resize_only else camera.resample(photo.rgb, conv, mean_colour(self.data))
             facts.update(converted=True, source=source, hfov_deg=round(k_photo.hfov_deg, 3),
                          padded=round(conv.padded, 4), cropped=round(conv.cropped, 4))
         return ModelInput(prepare_image(shown, self.data), shown, tuple(notes), facts)

@@ -308,7 +308,8 @@ def write_walks(root: str, house: House, geo: SceneGeometry, spec: DatasetSpec, 
         meta = {"format": SEQUENCE_FORMAT, "version": 1, "scene": scene_name(index), "split": split, "walk": t,
                 "frames": cfg.frames, "kidnap_frame": walk.kidnap_frame,
                 "odometry_noise": dataclasses.asdict(cfg.odometry), "step_m": list(cfg.step_m), "resolution": res,
-                "path_length_m": round(float(np.hypot(steps[:, 0], steps[:, 1]).sum()), 6), "seed": spec.seed}
+                "path_length_m": round(float(np.hypot(steps[:, 0], steps[:, 1]).sum()), 6), "seed": spec.seed,
+                "camera": {"hfov_deg": spec.camera.fov_deg}}  # the renderer's (docs/sequences.md): track reads it
         with open(os.path.join(folder, SEQUENCE_FILE), "w") as f:
             json.dump(meta, f, indent=1)
             f.write("\n")

@@ -6,11 +6,13 @@ in metres and pixels, the estimate before the refiner, the confidence, whether i
 calibrated threshold, the number of modes, the latency), ``DIR/trajectory.png`` (truth and
 estimate over the floorplan) and ``DIR/particles.gif`` (the particles frame by frame). The photos are
 converted to the model's camera as ``localize`` does (``--hfov``, ``--intrinsics``, the EXIF focal
-length, ``--pitch`` / ``--roll``; docs/cameras.md), what it did said once on stderr.
+length, ``--pitch`` / ``--roll``; docs/cameras.md), what it did said once on stderr. Without a
+camera flag the walk's ``sequence.json`` ``camera`` is used when it has one; any flag replaces it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -23,7 +25,7 @@ from PIL import Image
 
 from cf2loc_jax.core import files, validate
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
-from cf2loc_jax.data.sequences import is_sequence_folder, open_sequences
+from cf2loc_jax.data.sequences import SequenceDataset, is_sequence_folder, open_sequences
 from cf2loc_jax.evaluation import metrics, viz
 from cf2loc_jax.localization import camera
 from cf2loc_jax.localization.inference import load_run
@@ -114,11 +116,27 @@ def read_threshold(path: str | None) -> float | None:
     return float(value)
 
 
+def walk_converter(checkpoint: str, ds: SequenceDataset, user: camera.UserCamera | None) -> PhotoConverter:
+    """The photo converter of the run ``checkpoint`` for the walk ``ds`` (one sequence) and its camera:
+    ``user`` (the flags, which replace the walk's own and say so), else its ``sequence.json``'s, else
+    none told. A camera that does not fit the photos is refused here, on the first one, before any
+    model loads."""
+    walk = ds.sequences[0].camera
+    if user is None:
+        user = walk or camera.NO_CAMERA
+    elif walk is not None:
+        user = dataclasses.replace(user, told=dataclasses.replace(user.told, over=walk.told.path))
+    convert = PhotoConverter.for_run(checkpoint, user=user)
+    convert(ds.frames.scenes[ds.sequences[0].scene_index].image_paths[0])
+    return convert
+
+
 def track_folder(checkpoint: str, seq_dir: str, out_dir: str, overrides: tuple[str, ...] = (), seed: int = 0,
                  calibration: str | None = None, progress: bool = True,
-                 side_px: int = PICTURE_SIDE_PX, user: camera.UserCamera = camera.NO_CAMERA) -> list[dict[str, Any]]:
+                 side_px: int = PICTURE_SIDE_PX, user: camera.UserCamera | None = None) -> list[dict[str, Any]]:
     """Track the walk in ``seq_dir`` and write the pose records and pictures to ``out_dir``; every photo
-    is converted to the model's camera (``user``: the walk's camera, :mod:`cf2loc_jax.localization.camera`)."""
+    is converted to the model's camera (:mod:`cf2loc_jax.localization.camera`) from the walk's camera:
+    ``user`` (the flags), else its ``sequence.json``'s, else none told."""
     validate.at_least(side_px, MIN_PICTURE_PX, "--picture-px")
     if side_px > MAX_PICTURE_PX:
         raise InputError(f"--picture-px must be at most {MAX_PICTURE_PX}, got {side_px}")
@@ -128,7 +146,7 @@ def track_folder(checkpoint: str, seq_dir: str, out_dir: str, overrides: tuple[s
         raise InputError("not a walk folder (no odometry.txt); give one walk, e.g. ROOT/<walk> of a sequence root "
                          "(evaluate --sequences ROOT scores a whole split)", seq_dir)
     ds = open_sequences(seq_dir)
-    convert = PhotoConverter.for_run(checkpoint, user=user)  # bad camera flags before the model loads
+    convert = walk_converter(checkpoint, ds, user)
     run = load_run(checkpoint)
     notes: dict[str, None] = {}  # what the conversion said, once per distinct line
 
@@ -175,8 +193,8 @@ def build_parser() -> ArgumentParser:
     g.add_argument("--hfov", type=float, metavar="DEG", help="the photos' horizontal field of view (docs/cameras.md)")
     g.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
                    help="the photos' pinhole intrinsics in their pixels (as shown)")
-    p.add_argument("--pitch", type=float, default=0.0, metavar="DEG", help="camera tilt, positive looking down")
-    p.add_argument("--roll", type=float, default=0.0, metavar="DEG", help="camera roll about its viewing axis")
+    p.add_argument("--pitch", type=float, metavar="DEG", help="camera tilt, positive looking down (default 0)")
+    p.add_argument("--roll", type=float, metavar="DEG", help="camera roll about its viewing axis (default 0)")
     return p
 
 
@@ -188,7 +206,9 @@ def main(argv: list[str] | None = None) -> None:
     validate.at_least(args.picture_px, MIN_PICTURE_PX, "--picture-px")
     if args.picture_px > MAX_PICTURE_PX:
         raise InputError(f"--picture-px must be at most {MAX_PICTURE_PX}, got {args.picture_px}")
-    user = camera.check_user_camera(args.hfov, args.intrinsics, args.pitch, args.roll)
+    user = None  # no camera flag: the walk's sequence.json camera, if any
+    if any(v is not None for v in (args.hfov, args.intrinsics, args.pitch, args.roll)):
+        user = camera.check_user_camera(args.hfov, args.intrinsics, args.pitch or 0.0, args.roll or 0.0)
     recs = track_folder(args.checkpoint, args.sequence, out, tuple(overrides), args.seed, args.calibration,
                         not args.no_progress, args.picture_px, user)
     last = recs[-1]
