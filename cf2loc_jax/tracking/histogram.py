@@ -38,8 +38,8 @@ class HistogramConfig:
 
     raymatch: raymatch.RayMatchConfig = raymatch.RayMatchConfig()
     # log-likelihood = weight * F3Loc's -L1 / scale; 1 is F3Loc's, too flat to accumulate evidence on
-    # apartment walks (docs/tracking.md): 16 chosen from 1, 4, 16, 64 on the literal-plan dev walks
-    likelihood_weight: float = 16.0
+    # apartment walks (docs/tracking.md): 64, the best (and largest) of 1, 4, 16, 64 on the literal-plan dev walks
+    likelihood_weight: float = 64.0
     xy_rel: float = 0.1  # motion blur: sigma_xy = xy_rel * |d| + xy_abs_m
     xy_abs_m: float = 0.05
     theta_rel: float = 0.1  # sigma_theta = theta_rel * |dtheta| + theta_abs_deg
