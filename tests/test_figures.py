@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import cv2
 import numpy as np
@@ -228,3 +229,12 @@ def test_bad_figure_input_is_one_line_and_exit_2(trained_run, tiny_dataset, tmp_
     (damaged / figures.PREDICTIONS).write_text('{"scene": "a"}\nnot json\n')
     code, err = _main_exit([*oracle, "--out", str(tmp_path / "o2"), "--compare", str(damaged)], capsys)
     assert code == 2 and len(err) == 1 and "line 2: not JSON" in err[0], err
+
+
+def test_a_folder_being_written_is_named_for_what_it_becomes():
+    """--compare labels of a duplicated curve name the folder: the evaluation being written sits in
+    its staging folder, which must not show up as '.part'."""
+    from cf2loc_jax.core import files
+
+    assert figures.folder_label(os.path.join("runs", "q", "eval_test", files.STAGING)) == "eval_test"
+    assert figures.folder_label("runs/q/eval_test_k1/") == "eval_test_k1"

@@ -26,7 +26,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from cf2loc_jax.core import validate
+from cf2loc_jax.core import files, validate
 from cf2loc_jax.evaluation import metrics, plots
 from cf2loc_jax.core.errors import InputError
 
@@ -161,9 +161,17 @@ def labelled(evaluations: Sequence[Evaluated]) -> list[Curve]:
     count: dict[str, int] = {}
     for _, c in curves:
         count[c.label] = count.get(c.label, 0) + 1
-    name = lambda folder: os.path.basename(os.path.normpath(folder))  # noqa: E731
-    return [dataclasses.replace(c, label=f"{c.label} [{name(folder)}]") if count[c.label] > 1 else c
+    return [dataclasses.replace(c, label=f"{c.label} [{folder_label(folder)}]") if count[c.label] > 1 else c
             for folder, c in curves]
+
+
+def folder_label(folder: str) -> str:
+    """An evaluation folder's name in a table; the one being written is read from its staging
+    folder (:func:`cf2loc_jax.core.files.one_generation`), named for the folder it will become."""
+    path = os.path.normpath(folder)
+    if os.path.basename(path) == files.STAGING:
+        path = os.path.dirname(path)
+    return os.path.basename(path)
 
 
 # --------------------------------------------------------------------------- the error CDF
