@@ -47,7 +47,7 @@ from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
 QUICKSTART_DATA = "runs/quickstart/data"
 # What bin/quickstart passes to ``python -m cf2loc_jax.synthetic`` (tests/test_ablate.py keeps them equal).
 QUICKSTART_SYNTHETIC_ARGS = ("--scenes", "320", "--views-per-scene", "8", "--image-size", "120", "224",
-                             "--preset", "small", "--seed", "0", "--val-fraction", "0.05",
+                             "--preset", "small:3,apartment:1", "--seed", "0", "--val-fraction", "0.05",
                              "--test-fraction", "0.25", "--trajectories", "1", "--frames", "16",
                              "--kidnap-share", "0.25", "--workers", "2")
 MIN_QUERIES = 300  # below this a difference of a few points of recall is noise (issue 12)

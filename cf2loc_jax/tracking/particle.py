@@ -64,7 +64,9 @@ class TrackerConfig:
     warm_start_step: int = 5  # warm proposals start at this index of the DDIM schedule (0 = pure noise)
     proposal_share: float = 0.05  # prior mass of the frame's proposals against the propagated particles
     likelihood: str = "raymatch"
-    raymatch_weight: float = 5.0  # log-likelihood = raymatch_weight * F3Loc's -L1 / scale (validation: 1, 5, 20)
+    # log-likelihood = raymatch_weight * F3Loc's -L1 / scale: 20, the best of 5, 20, 80 on the literal-plan dev
+    # walks (an earlier CNN model's synthetic validation walks preferred 5 of 1, 5, 20; docs/tracking.md)
+    raymatch_weight: float = 20.0
     elbo_timesteps: tuple[int, ...] = (50, 150)  # diffusion steps of the ELBO energy
     temperature: float = 0.05  # elbo: log-likelihood = -energy / temperature
     kde_floor: float = 1e-3  # the kde likelihood's floor, as a share of one sample's kernel peak
