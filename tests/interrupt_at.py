@@ -48,6 +48,9 @@ def arm(target: str, nth: int, delay: float) -> None:
 
 if __name__ == "__main__":
     target, nth, delay, module, *argv = sys.argv[1:]
+    # As at a terminal: a process started in the background of a non-interactive shell (nohup ... &,
+    # some CI runners) inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     arm(target, int(nth), float(delay))
     sys.argv = [module, *argv]
     runpy.run_module(module, run_name="__main__", alter_sys=True)
