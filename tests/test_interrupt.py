@@ -37,7 +37,8 @@ def interrupted(target: str, nth: int, delay: float, module: str, *args, cache: 
                           capture_output=True, text=True, env=env, cwd=ROOT, timeout=300, start_new_session=True)
     lines = proc.stderr.splitlines()
     assert proc.returncode == 130 and lines[-1:] == ["interrupted"], (proc.returncode, proc.stderr[-3000:])
-    assert all("warning: " in line for line in lines[:-1]), proc.stderr[-3000:]  # the command's own, one line each
+    # the command's own one-line notes: warnings, and what track did with the walk's camera
+    assert all("warning: " in line or ": camera " in line for line in lines[:-1]), proc.stderr[-3000:]
 
 
 def previous_outputs(folder: Path, names: tuple[str, ...]) -> dict[str, bytes]:
@@ -104,8 +105,8 @@ def test_synthetic_walks_leave_no_folder(tmp_path, workers):
     """With ``--workers 2`` the pool's workers get the Ctrl-C too: none prints a traceback."""
     out = tmp_path / "data"
     target = ("cf2loc_jax.synthetic.writer:_scene_job", 2, 0) if workers == 1 else (
-        "multiprocessing.pool:Pool.imap_unordered", 1, 1.0)  # while the workers render
-    interrupted(*target, "cf2loc_jax.synthetic", "--out", out, "--scenes", 3 if workers == 1 else 40,
+        "multiprocessing.pool:Pool.imap_unordered", 1, 1.0)  # while the workers render (400 scenes: seconds)
+    interrupted(*target, "cf2loc_jax.synthetic", "--out", out, "--scenes", 3 if workers == 1 else 400,
                 "--views-per-scene", 1, "--image-size", 32, 48, "--preset", "small", "--trajectories", 1,
                 "--frames", 3, "--workers", workers, "--no-progress")
     assert os.listdir(tmp_path) == []  # neither the output nor its .tmp-* folder
