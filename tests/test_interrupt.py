@@ -30,7 +30,7 @@ TRACK_FLAGS = ("--no-progress", "--config.tracking.likelihood=kde", "--config.tr
 def interrupted(target: str, nth: int, delay: float, module: str, *args, cache: bool = True) -> None:
     """Run ``python -m module args`` with Ctrl-C (SIGINT to its process group) at the ``nth`` call of
     ``target`` (+``delay`` s); it must exit 130 with the line ``interrupted`` on stderr, after nothing
-    but the command's own one-line warnings (no traceback, no crash). ``cache=False``: without the
+    but the command's own one-line notes (no traceback, no crash). ``cache=False``: without the
     persistent compilation cache, so that XLA really compiles."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu", **({} if cache else {"CF2LOC_XLA_CACHE": ""})}
     proc = subprocess.run([sys.executable, str(RUNNER), target, str(nth), str(delay), module, *map(str, args)],
