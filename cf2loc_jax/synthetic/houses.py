@@ -491,7 +491,6 @@ def _carve_closet(rng, layout: _Layout, cfg: HouseConfig) -> None:
     keep = np.arange(len(layout.rects)) != i
     layout.rects = np.concatenate([layout.rects[keep], np.array([beside, rest], dtype=np.int64)])
     layout.room = np.concatenate([layout.room[keep], [rid, rid]])
-    layout.corridors = set(layout.corridors)
 
 
 def _transform_rects(rects: np.ndarray, kind: str, w: int, h: int) -> np.ndarray:
