@@ -75,6 +75,36 @@ def test_in_free_space_reads_the_mask_at_the_pose_pixel():
     np.testing.assert_array_equal(np.asarray(particle.in_free_space(jnp.asarray(free), poses)), [[True, False, False, False]])
 
 
+def test_uniform_free_poses_are_drawn_in_each_maps_own_extent_whatever_the_padding():
+    """A 40 x 60 px map a third free, padded into a 400 x 600 raster beside a map that fills it:
+    every draw lands in its own free space (drawn over the padding, 8 tries would leave many out)."""
+    free = np.zeros((2, 400, 600), bool)
+    free[0, 10:30, 10:50] = True  # a third of the small map's own 40 x 60 px
+    free[1] = True
+    wh = jnp.array([[60.0, 40.0], [600.0, 400.0]])
+    poses = particle.uniform_free_poses(jnp.asarray(free), wh, jax.random.PRNGKey(0), 256)
+    assert poses.shape == (2, 256, 3)
+    assert bool(np.all(particle.in_free_space(jnp.asarray(free), poses)))
+    xy = np.asarray(poses[0, :, :2])
+    assert xy[:, 0].min() < 15 and xy[:, 0].max() > 45 and xy[:, 1].min() < 13 and xy[:, 1].max() > 27  # all of it
+
+
+def test_tracking_chunks_group_maps_of_one_size_and_pad_to_one_shape():
+    from types import SimpleNamespace
+
+    from cf2loc_jax.tracking import run
+
+    seqs = [SimpleNamespace(frame_ids=[0] * n, resolution=0.02) for n in (5, 5, 5, 5, 3)]
+    sizes = [900, 100, 400, 100, 50]
+    assert list(run._chunks(seqs, 2, sizes)) == [[1, 3], [2, 0], [4]]  # by size within one walk length
+    rasters = [np.zeros((300, 100)), np.zeros((10, 513))]
+    assert run.raster_shape(rasters) == (512, 768)
+    stacked = run.pad_stack([np.ones((3, 2)), np.ones((1, 4))], 0.0, (4, 5))
+    assert stacked.shape == (2, 4, 5) and stacked.sum() == 10
+    with pytest.raises(ValueError, match="smaller"):
+        run.pad_stack([np.ones((3, 2))], 0.0, (2, 2))
+
+
 def _grid(rows=20, cols=30, orn=36):
     table = np.ones((1, rows, cols, orn), np.float32)
     free = np.ones((1, rows, cols), bool)

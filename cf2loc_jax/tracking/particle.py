@@ -161,12 +161,14 @@ def in_free_space(free: jax.Array, poses: jax.Array) -> jax.Array:
     return inside & got
 
 
-def uniform_free_poses(free: jax.Array, key: jax.Array, n: int, tries: int = 8) -> jax.Array:
+def uniform_free_poses(free: jax.Array, wh: jax.Array, key: jax.Array, n: int, tries: int = 8) -> jax.Array:
     """``n`` poses ``[B, n, 3]`` uniform over each free mask ``[B, H, W]`` and all headings (rejection
-    sampling with ``tries * n`` candidates; a mask too small for that keeps some outside)."""
-    b, h, w = free.shape
+    sampling with ``tries * n`` candidates within each map's own ``wh [B, 2]`` px, so padding the
+    masks changes nothing; a mask too small for that keeps some outside)."""
+    b = free.shape[0]
+    chex.assert_shape(wh, (b, 2))
     k_xy, k_th, k_pick = jax.random.split(key, 3)
-    xy = jax.random.uniform(k_xy, (b, tries * n, 2)) * jnp.array([w, h], jnp.float32)
+    xy = jax.random.uniform(k_xy, (b, tries * n, 2)) * wh[:, None, :]
     th = jax.random.uniform(k_th, (b, tries * n, 1), maxval=2.0 * math.pi)
     cand = jnp.concatenate([xy, th], -1)
     rank = in_free_space(free, cand) + jax.random.uniform(k_pick, cand.shape[:2], maxval=0.5)
@@ -369,7 +371,7 @@ def track_frame(stage1: Stage1Model, refiner: DenseRefiner | None, variables: An
     if state is None:
         pool = samples
         if cfg.init_uniform:
-            pool = jnp.concatenate([samples, uniform_free_poses(inputs.free, k_uni, cfg.init_uniform)], axis=1)
+            pool = jnp.concatenate([samples, uniform_free_poses(inputs.free, inputs.wh, k_uni, cfg.init_uniform)], axis=1)
         prior = jnp.full(pool.shape[:2], -math.log(pool.shape[1]))
     else:
         pool = jnp.concatenate([state.particles, samples], axis=1)

@@ -85,24 +85,44 @@ def free_space(gray: np.ndarray, scene_dir: str, resolution: float) -> np.ndarra
     return flood == 1
 
 
-def pad_stack(arrays: list[np.ndarray], fill) -> np.ndarray:
-    """Rasters ``[H_i, W_i, ...]`` stacked ``[n, max H, max W, ...]``, padded with ``fill``."""
+def pad_stack(arrays: list[np.ndarray], fill, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """Rasters ``[H_i, W_i, ...]`` stacked ``[n, H, W, ...]``, padded with ``fill``; ``(H, W)`` is
+    ``shape`` (at least the largest raster) or the largest raster's."""
     h = max(a.shape[0] for a in arrays)
     w = max(a.shape[1] for a in arrays)
+    if shape is not None:
+        if shape[0] < h or shape[1] < w:
+            raise ValueError(f"pad_stack: shape {shape} is smaller than the largest raster ({h}, {w})")
+        h, w = shape
     out = np.full((len(arrays), h, w, *arrays[0].shape[2:]), fill, arrays[0].dtype)
     for i, a in enumerate(arrays):
         out[i, :a.shape[0], :a.shape[1]] = a
     return out
 
 
-def _chunks(seqs: list[Sequence], batch: int) -> Iterator[list[int]]:
-    """Indices of sequences with one length and resolution, ``batch`` at a time."""
+def _chunks(seqs: list[Sequence], batch: int, sizes: list[int]) -> Iterator[list[int]]:
+    """Indices of sequences with one length and resolution, ``batch`` at a time, in order of
+    ``sizes`` (the maps' areas): the histogram filter's grids are padded to the chunk's largest, and
+    its cost grows with their area, so small homes go with small homes."""
     groups: dict[tuple[int, float], list[int]] = {}
     for i, s in enumerate(seqs):
         groups.setdefault((len(s.frame_ids), float(s.resolution)), []).append(i)
     for idx in groups.values():
+        idx = sorted(idx, key=lambda i: sizes[i])
         for start in range(0, len(idx), batch):
             yield idx[start:start + batch]
+
+
+RASTER_BUCKET_PX = 256  # CF2Loc's rasters are padded to a multiple of this: one compiled shape per call
+
+
+def raster_shape(rasters: list[np.ndarray]) -> tuple[int, int]:
+    """The padded ``(H, W)`` every chunk's CF2Loc rasters share: the largest, rounded up to
+    :data:`RASTER_BUCKET_PX` (the particle filter's cost does not grow with it; each new shape
+    would compile the tracker again, ~10 s on a CPU)."""
+    def up(n: int) -> int:
+        return -(-n // RASTER_BUCKET_PX) * RASTER_BUCKET_PX
+    return up(max(r.shape[0] for r in rasters)), up(max(r.shape[1] for r in rasters))
 
 
 @functools.lru_cache(maxsize=8)
@@ -188,11 +208,12 @@ def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...],
             tables.append(raymatch.cached_table(g, float(s.resolution), rcfg, name, grid, raymatch_cache))
     bar = tqdm(total=sum(len(s.frame_ids) for s in seqs), desc=f"track {ds.frames.split}", unit="frame",
                disable=not progress, dynamic_ncols=True)
-    for chunk in _chunks(seqs, batch_size):  # rasters and tables padded to the chunk's largest
+    padded = raster_shape(fulls)
+    for chunk in _chunks(seqs, batch_size, [g.size for g in grays]):  # tables padded to the chunk's largest
         cs = [seqs[i] for i in chunk]
         res = float(cs[0].resolution)
-        full = pad_stack([fulls[i] for i in chunk], fill)
-        free = pad_stack([frees[i] for i in chunk], False)
+        full = pad_stack([fulls[i] for i in chunk], fill, padded)
+        free = pad_stack([frees[i] for i in chunk], False, padded)
         grids = None if tables is None else histogram.stack_grids([tables[i] for i in chunk], [frees[i] for i in chunk])
         fn = _cf2loc_fn(run.stage1, run.refiner if run.two_stage else None, sampler, cfg, res, layout_sign)
         hfn = _histogram_fn(hcfg)
