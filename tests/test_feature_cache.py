@@ -254,6 +254,36 @@ def test_a_cached_run_ends_where_the_uncached_one_does(tiny_dataset, tmp_path, c
     assert not list((tmp_path / "other").glob("checkpoints/*/[0-9]*"))  # no step was saved
 
 
+def _features(root, split="train"):
+    s = FeatureStore.open(str(root)).split(split)
+    return np.stack([s[i] for i in range(len(s))])
+
+
+def test_a_refiner_cache_from_the_stage1_cache_is_the_one_from_the_photos(tiny_dataset, trained_run, tmp_path,
+                                                                          capsys):
+    """``cache build --from``: the refiner's tokens from the stage-1 run's cached image grid equal
+    those computed from the photos (same fingerprint: training accepts either); a stage-1 run whose
+    photo path is trained has no such cache (one line)."""
+    steps = {"train.max_steps": 1, "train.eval_every_steps": 1, "train.checkpoint_every_steps": 1}
+    run = tmp_path / "frozen"
+    train.train_and_evaluate(frozen_config(tiny_dataset, **steps), str(run), progress=False)
+    cache.main(["build", "--config", _config_file(tmp_path, f"frozen_config({str(tiny_dataset)!r})"),
+                "--out", str(tmp_path / "grid"), "--no-progress"])
+    refiner = _config_file(tmp_path, f"tiny_refiner_config({str(run)!r})")
+    cache.main(["build", "--config", refiner, "--out", str(tmp_path / "photos"), "--no-progress"])
+    cache.main(["build", "--config", refiner, "--out", str(tmp_path / "from"), "--no-progress",
+                "--from", str(tmp_path / "grid")])
+    assert FeatureStore.open(str(tmp_path / "from")).fingerprint == FeatureStore.open(str(tmp_path / "photos")).fingerprint
+    got, want = _features(tmp_path / "from"), _features(tmp_path / "photos")
+    assert got.shape == want.shape and float(np.abs(want).max()) > 0
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    cnn_refiner = tmp_path / "cnn"
+    cnn_refiner.mkdir()
+    err = _cli_error(capsys, cache.main, ["build", "--config", _config_file(cnn_refiner, f"tiny_refiner_config({str(trained_run[0])!r})"),
+                                          "--out", str(tmp_path / "x"), "--from", str(tmp_path / "grid")])
+    assert "frozen image backbone" in err and not (tmp_path / "x").exists()
+
+
 def test_a_config_that_trains_the_photo_path_is_refused(tiny_dataset, tmp_path):
     c = tiny_config(tiny_dataset, **{"data.feature_cache": str(tmp_path / "x"), "train.max_steps": 1})
     with pytest.raises(InputError, match="freeze_image_backbone is False"):

@@ -215,10 +215,11 @@ class Stage1Model(nn.Module):
         chex.assert_rank(image, 4)
         return self.image_encoder.grid_features(image)
 
-    def encode_image(self, image: jax.Array) -> jax.Array:
-        """Image tokens ``[B, T, d]`` alone (eval mode): what the refiner reads from stage 1."""
-        chex.assert_rank(image, 4)
-        return self.image_encoder(image, False)[0]
+    def encode_image(self, image: jax.Array | None, image_grid: jax.Array | None = None) -> jax.Array:
+        """Image tokens ``[B, T, d]`` alone (eval mode): what the refiner reads from stage 1;
+        from the photo or its cached :meth:`image_grid`."""
+        chex.assert_rank(image if image_grid is None else image_grid, 4)
+        return self.image_encoder(image, False, image_grid)[0]
 
     def encode(self, image: jax.Array | None, floorplan: jax.Array, train: bool = False,
                image_grid: jax.Array | None = None) -> Encoding:

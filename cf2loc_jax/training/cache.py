@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from cf2loc_jax.core import configlib, runtime, validate
 from cf2loc_jax.core.errors import ArgumentParser, InputError, cli
-from cf2loc_jax.data.feature_cache import DTYPES, FeatureStore, StoreWriter, frames_sha256
+from cf2loc_jax.data.feature_cache import DTYPES, FeatureStore, SplitFeatures, StoreWriter, frames_sha256
 from cf2loc_jax.data.layouts import FrameDataset
 from cf2loc_jax.data.transforms import prepare_image
 from cf2loc_jax.models import experiment
@@ -63,11 +63,14 @@ def tree_sha256(tree: Any) -> str:
 @dataclasses.dataclass
 class FrozenPath:
     """The frozen image path of a config: a jitted ``fn(images [B, H, W, 3]) -> [B, *shape]``,
-    the per-frame shape and the fingerprint."""
+    the per-frame shape and the fingerprint; for a refiner, also ``from_grid``, the same tokens
+    from the stage-1 run's cached image grid (its cache: ``source``, the stage-1 frozen path)."""
 
     fn: Callable[[jax.Array], jax.Array]
     shape: tuple[int, ...]
     fingerprint: dict
+    from_grid: Callable[[jax.Array], jax.Array] | None = None
+    source: "FrozenPath | None" = None
 
 
 def _stage1_weights(config: ml_collections.ConfigDict):
@@ -105,7 +108,7 @@ def frozen_path(config: ml_collections.ConfigDict, stage1: tuple | None = None,
         rows, cols = model.config.image_token_grid
         width = model.config.vit.embed_dim if model.config.image_backbone == "dinov2_vits14" else None
     else:
-        _, model, s1_vars, _ = stage1
+        s1_config, model, s1_vars, _ = stage1
         params = {"image_encoder": s1_vars["params"]["image_encoder"]}
         method = Stage1Model.encode_image
         rows, cols = model.config.image_token_grid
@@ -117,7 +120,11 @@ def frozen_path(config: ml_collections.ConfigDict, stage1: tuple | None = None,
         width = jax.eval_shape(fn, jax.ShapeDtypeStruct((1, h, w, 3), jnp.float32)).shape[-1]
     shape = (rows, cols, width) if config.stage == 1 else (rows * cols, width)
     precision = (config if config.stage == 1 else stage1[0]).get("precision", "fp32")
-    return FrozenPath(fn, shape, fingerprint(config, model, params, precision))
+    path = FrozenPath(fn, shape, fingerprint(config, model, params, precision))
+    if config.stage == 2 and s1_config.model.freeze_image_backbone:
+        path.from_grid = jax.jit(lambda grid: model.apply(variables, None, grid, method=method))
+        path.source = frozen_path(s1_config, variables=s1_vars)
+    return path
 
 
 def require(config: ml_collections.ConfigDict, path: FrozenPath, ds: FrameDataset) -> FeatureStore:
@@ -140,12 +147,29 @@ class _Photo:
         return prepare_image(self.ds.read_image(int(index)), self.cfg)
 
 
+def _grid_source(path: FrozenPath, root: str, datasets: dict[str, FrameDataset]) -> dict[str, SplitFeatures]:
+    """The stage-1 cache at ``root`` as the input of a refiner's cache (``cache build --from``),
+    per split; refused unless it holds the image grid of this refiner's stage-1 run, for these frames."""
+    if path.source is None:
+        raise InputError("--from builds a refiner's cache from its stage-1 run's cache: this config is not a "
+                         "refiner on a stage-1 run with a frozen image backbone", root)
+    store = FeatureStore.open(root)
+    store.require(path.source.fingerprint)
+    if tuple(store.shape) != tuple(path.source.shape):
+        raise InputError(f"the cache holds features of shape {store.shape}, the stage-1 run's image grid is "
+                         f"{path.source.shape}", root)
+    return {split: store.split(split, len(ds), frames_sha256(ds)) for split, ds in datasets.items()}
+
+
 def build(config: ml_collections.ConfigDict, out: str, splits: tuple[str, ...], dtype: str = "float32",
-          shard_size: int = 1024, batch_size: int = 8, stage1: tuple | None = None, progress: bool = True) -> dict:
+          shard_size: int = 1024, batch_size: int = 8, stage1: tuple | None = None, progress: bool = True,
+          from_cache: str | None = None) -> dict:
     """Compute and store the frozen features of every frame of ``splits``; resumes a partial build.
-    Returns ``{split: frames written now}``."""
+    ``from_cache`` (a refiner): read the stage-1 run's cached image grid instead of the photos
+    (the same tokens, without running the frozen backbone again). Returns ``{split: frames written now}``."""
     path = frozen_path(config, stage1)
     datasets = {split: experiment.open_split(config, split, progress=False) for split in splits}  # before --out is made
+    grids = None if from_cache is None else _grid_source(path, from_cache, datasets)
     writer = StoreWriter(out, path.fingerprint, path.shape, dtype, shard_size)
     data_cfg = experiment.data_config(config)
     written = {}
@@ -156,14 +180,16 @@ def build(config: ml_collections.ConfigDict, out: str, splits: tuple[str, ...], 
                    desc=f"cache {split}", unit="photo", disable=not progress, dynamic_ncols=True)
         for shard in pending:
             frames = np.arange(shard * shard_size, min((shard + 1) * shard_size, len(ds)))
-            batches = (grain.MapDataset.source(frames).map(_Photo(ds, data_cfg)).batch(batch_size)
+            source = _Photo(ds, data_cfg) if grids is None else grids[split].__getitem__
+            fn = path.fn if grids is None else path.from_grid
+            batches = (grain.MapDataset.source(frames).map(source).batch(batch_size)
                        .to_iter_dataset(grain.ReadOptions(num_threads=data_cfg.read_threads)))
-            if data_cfg.num_workers > 0:
+            if data_cfg.num_workers > 0 and grids is None:
                 batches = batches.mp_prefetch(grain.MultiprocessingOptions(num_workers=data_cfg.num_workers))
             feats = []
-            for images in batches:
-                feats.append(np.asarray(jax.device_get(path.fn(jnp.asarray(images)))))
-                bar.update(len(images))
+            for inputs in batches:
+                feats.append(np.asarray(jax.device_get(fn(jnp.asarray(inputs)))))
+                bar.update(len(inputs))
             writer.write_shard(split, shard, np.concatenate(feats))
             written[split] += len(frames)
         bar.close()
@@ -181,6 +207,8 @@ def build_parser() -> ArgumentParser:
     b.add_argument("--shard-size", type=int, default=1024, help="frames per shard")
     b.add_argument("--batch-size", type=int, default=8, help="photos per call of the frozen path")
     b.add_argument("--workdir", default=".", help="where a refiner config's relative stage1_run is resolved")
+    b.add_argument("--from", dest="from_cache", default=None,
+                   help="a refiner config: its stage-1 run's feature cache, read instead of the photos")
     b.add_argument("--no-progress", action="store_true")
     c = sub.add_parser("check", help="verify every shard's size, record count and sha256")
     c.add_argument("cache")
@@ -215,7 +243,7 @@ def main(argv: list[str] | None = None) -> None:
     splits = tuple(dict.fromkeys(splits))
     t0 = time.perf_counter()
     written = build(config, args.out, splits, args.dtype, args.shard_size, args.batch_size, stage1,
-                    not args.no_progress)
+                    not args.no_progress, args.from_cache)
     seconds = time.perf_counter() - t0
     store = FeatureStore.open(args.out)
     print(json.dumps({"cache": args.out, "written": written, "seconds": round(seconds, 1),
