@@ -39,6 +39,7 @@ run's depth head (``model.depth_head``) predicts from the photo.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import functools
 import hashlib
@@ -75,6 +76,7 @@ F3LOC_LIKELIHOOD_SCALE = 40.0  # ``lambd`` of F3Loc's localize: exp(-L1 / lambd)
 DEFAULT_MEMORY_LIMIT_GIB = 4.0
 DEFAULT_QUERY_CHUNK = 16  # queries per jitted matching call
 DEFAULT_CAST_CHUNK = 1 << 20  # rays per cast_rays call while building a table
+CAST_THREADS = 4  # at most this many threads cast a table's rays
 GRID_BUCKET_CELLS = 16  # tables are padded to multiples of this (fewer compiled shapes)
 SUGGEST_STEP_QUANTUM_M = 0.05  # a suggested grid step is rounded up to this
 FLOAT_BYTES = 4
@@ -225,12 +227,19 @@ def build_table(gray: np.ndarray, resolution: float, cfg: RayMatchConfig, name: 
     thetas = np.arange(n_orn, dtype=np.float64) * (2.0 * math.pi / n_orn)
     max_px = cfg.max_range_m / float(resolution)
     out = np.empty(total, np.float32)
-    for start in range(0, total, cfg.cast_chunk):  # chunks of rays (bounded memory), not poses
-        flat = np.arange(start, min(start + cfg.cast_chunk, total))
+
+    def cast(start: int, stop: int) -> None:
+        flat = np.arange(start, stop)
         cell, orn = np.divmod(flat, n_orn)
         x, y = grid.corner_px(*np.divmod(cell, grid.cols))
         ranges = rays.cast_rays(occ, np.stack([x, y], -1), thetas[orn], max_px)
         out[flat] = np.minimum(ranges * resolution, cfg.max_range_m)
+
+    # chunks of rays (bounded memory), at least one per core: numpy's arithmetic releases the GIL
+    workers = min(CAST_THREADS, os.cpu_count() or 1)
+    chunk = max(1, min(cfg.cast_chunk, -(-total // workers)))
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        list(pool.map(lambda a: cast(a, min(a + chunk, total)), range(0, total, chunk)))
     return LookupTable(out.reshape(grid.rows, grid.cols, n_orn), grid, time.perf_counter() - t0)
 
 

@@ -58,26 +58,28 @@ def cast_rays(
         t_max_x = np.where(dx > 0, (ci + 1 - ox) / dx, np.where(dx < 0, (ci - ox) / dx, np.inf))
         t_max_y = np.where(dy > 0, (cj + 1 - oy) / dy, np.where(dy < 0, (cj - oy) / dy, np.inf))
     result = np.full(n, float(max_dist))
-    active = np.ones(n, dtype=bool)
+    occ_flat = occ.ravel()
+    # The marching rays' state, compacted as rays finish (contiguous arithmetic, no gathers).
+    state = [np.arange(n), ci, cj, t_max_x, t_max_y, t_delta_x, t_delta_y, step_i, step_j]
     # Origins outside the map or on an obstacle cell still march from their cell, as F3Loc does.
     max_steps = int(2 * (h + w)) + 4
     for _ in range(max_steps):
-        idx = np.nonzero(active)[0]
+        idx, ci, cj, tmx, tmy, tdx, tdy, si, sj = state
         if idx.size == 0:
             break
-        go_x = t_max_x[idx] < t_max_y[idx]
-        t = np.where(go_x, t_max_x[idx], t_max_y[idx])
-        ci[idx] += np.where(go_x, step_i[idx], 0)
-        cj[idx] += np.where(go_x, 0, step_j[idx])
-        t_max_x[idx] += np.where(go_x, t_delta_x[idx], 0.0)
-        t_max_y[idx] += np.where(go_x, 0.0, t_delta_y[idx])
-        a, b = ci[idx], cj[idx]
-        outside = (a < 0) | (a >= w) | (b < 0) | (b >= h)
-        hit = np.zeros_like(outside)
-        inside = ~outside
-        hit[inside] = occ[b[inside], a[inside]]
-        result[idx[hit]] = t[hit]
-        active[idx[outside | hit]] = False
+        go_x = tmx < tmy
+        t = np.where(go_x, tmx, tmy)
+        ci += np.where(go_x, si, 0)
+        cj += np.where(go_x, 0, sj)
+        tmx += np.where(go_x, tdx, 0.0)
+        tmy += np.where(go_x, 0.0, tdy)
+        outside = (ci < 0) | (ci >= w) | (cj < 0) | (cj >= h)
+        hit = ~outside & occ_flat[np.clip(cj, 0, h - 1) * w + np.clip(ci, 0, w - 1)]
+        done = outside | hit
+        if done.any():
+            result[idx[hit]] = t[hit]
+            keep = ~done
+            state = [a[keep] for a in state]
     return result
 
 
