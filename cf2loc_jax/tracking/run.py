@@ -114,6 +114,7 @@ def _chunks(seqs: list[Sequence], batch: int, sizes: list[int]) -> Iterator[list
 
 
 RASTER_BUCKET_PX = 256  # CF2Loc's rasters are padded to a multiple of this: one compiled shape per call
+GRID_BUCKET_CELLS = 64  # and its lookup tables (the raymatch likelihood) to a multiple of this
 
 
 def raster_shape(rasters: list[np.ndarray]) -> tuple[int, int]:
@@ -209,12 +210,17 @@ def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...],
     bar = tqdm(total=sum(len(s.frame_ids) for s in seqs), desc=f"track {ds.frames.split}", unit="frame",
                disable=not progress, dynamic_ncols=True)
     padded = raster_shape(fulls)
-    for chunk in _chunks(seqs, batch_size, [g.size for g in grays]):  # tables padded to the chunk's largest
+    cf_grid_shape = None if tables is None else histogram.grid_shape(tables, GRID_BUCKET_CELLS)
+    for chunk in _chunks(seqs, batch_size, [g.size for g in grays]):  # the filter's tables padded to the chunk's largest
         cs = [seqs[i] for i in chunk]
         res = float(cs[0].resolution)
         full = pad_stack([fulls[i] for i in chunk], fill, padded)
         free = pad_stack([frees[i] for i in chunk], False, padded)
-        grids = None if tables is None else histogram.stack_grids([tables[i] for i in chunk], [frees[i] for i in chunk])
+        grids = cf_grids = None
+        if HIST_LEARNED in methods or HIST_ORACLE in methods:
+            grids = histogram.stack_grids([tables[i] for i in chunk], [frees[i] for i in chunk])
+        if ray_cf2loc:  # CF2Loc's lookups do not grow with the grid: one padded shape, one compile
+            cf_grids = histogram.stack_grids([tables[i] for i in chunk], [frees[i] for i in chunk], cf_grid_shape)
         fn = _cf2loc_fn(run.stage1, run.refiner if run.two_stage else None, sampler, cfg, res, layout_sign)
         hfn = _histogram_fn(hcfg)
         state, beliefs = None, {m: None for m in (HIST_LEARNED, HIST_ORACLE)}
@@ -224,7 +230,7 @@ def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...],
             if CF2LOC in methods:
                 inputs = particle.FrameInputs(jnp.asarray(batch["image"]), jnp.asarray(batch["floorplan"]),
                                               jnp.asarray(batch["wh"]), jnp.asarray(batch["resolution"]),
-                                              jnp.asarray(full), jnp.asarray(free), grids if ray_cf2loc else None)
+                                              jnp.asarray(full), jnp.asarray(free), cf_grids)
                 odo_px = None if odo_m is None else odo_m.at[:, :2].divide(res)
                 key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), k), chunk[0])
                 (state, fo), ms = _timed(fn, variables, state, odo_px, inputs, key)
