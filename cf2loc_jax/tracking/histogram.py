@@ -123,6 +123,18 @@ def _blur(belief: jax.Array, taps: jax.Array, axis: int, circular: bool) -> jax.
     return out
 
 
+def _turn_matrix(shift: jax.Array, orn: int) -> jax.Array:
+    """``[B, O, O]``: heading ``o`` after turning by ``shift [B]`` bins reads bin ``o - floor(shift)``
+    with weight ``1 - frac`` and the bin before it with ``frac`` (circular). A matrix, not a roll by
+    a per-sequence amount: XLA:CPU ran that roll 7x slower than this product."""
+    lo = jnp.floor(shift)
+    frac = (shift - lo)[:, None, None]
+    src = jnp.arange(orn)
+    read = (src[None, :] - lo[:, None].astype(jnp.int32)) % orn  # [B, O]
+    return ((1.0 - frac) * (src[None, None, :] == read[..., None])
+            + frac * (src[None, None, :] == ((read - 1) % orn)[..., None])).astype(jnp.float32)
+
+
 def motion_update(belief: jax.Array, odometry_m: jax.Array, grids: Grids, resolution: jax.Array,
                   cfg: HistogramConfig) -> jax.Array:
     """Shift each heading's plane by the increment ``odometry_m [B, 3]`` (dx, dy in metres in the
@@ -142,19 +154,19 @@ def motion_update(belief: jax.Array, odometry_m: jax.Array, grids: Grids, resolu
 
     per_orn = jax.vmap(shift_plane, in_axes=(2, 0, 0), out_axes=2)
     moved = jax.vmap(per_orn)(belief, dr, dc)
-    shift = dth / bin_rad  # [B] bins
-    lo = jnp.floor(shift)
-    frac = (shift - lo)[:, None, None, None]
-    rolled = jax.vmap(lambda b, k: jnp.roll(b, k, axis=-1))(moved, lo.astype(jnp.int32))
-    turned = (1.0 - frac) * rolled + frac * jnp.roll(rolled, 1, axis=-1)
+    turned = jnp.einsum("brcp,bop->brco", moved, _turn_matrix(dth / bin_rad, orn),
+                        precision=jax.lax.Precision.HIGHEST)
     d_m = jnp.hypot(odometry_m[:, 0], odometry_m[:, 1])
     sig_xy = (cfg.xy_rel * d_m + cfg.xy_abs_m) / step_m
     sig_th = (cfg.theta_rel * jnp.abs(dth) + math.radians(cfg.theta_abs_deg)) / bin_rad
     out = _blur(turned, _gauss(sig_xy, cfg.blur_halfwidth), 1, False)
     out = _blur(out, _gauss(sig_xy, cfg.blur_halfwidth), 2, False)
     out = _blur(out, _gauss(sig_th, cfg.blur_halfwidth), 3, True)
-    out = jnp.where(grids.free[..., None], out, 0.0)
-    return out / jnp.maximum(jnp.sum(out, axis=(1, 2, 3), keepdims=True), TINY)
+    # Masked and renormalised as a product and a contraction: XLA:CPU ran the equal
+    # where-then-sum ~10x slower here (1 s against 0.1 s a call on 16 apartment-size grids).
+    free = grids.free.astype(out.dtype)
+    total = jnp.einsum("brco,brc->b", out, free)[:, None, None, None]
+    return out * free[..., None] / jnp.maximum(total, TINY)
 
 
 def observe(belief: jax.Array, query_rays: jax.Array, grids: Grids, cfg: HistogramConfig) -> jax.Array:
