@@ -18,6 +18,7 @@ import yaml
 from cf2loc_jax.evaluation import evaluate, raymatch
 from cf2loc_jax.floorplan import rays
 from cf2loc_jax.models import experiment
+from cf2loc_jax.models.stage1 import Stage1Model
 from cf2loc_jax.weights import checkpoints
 from cf2loc_jax.core.errors import InputError
 
@@ -162,6 +163,24 @@ def _untrained_run(root, path):
     store.wait()
     store.close()
     return path
+
+
+def test_depth_from_the_photos_image_grid_is_the_depth_from_the_photo(tiny_dataset):
+    """``depth_fn(from_grid=True)`` (the tracker computes the photo's features once for CF2Loc and
+    the depth head) reads the same depth40 as from the photo."""
+    from conftest import tiny_config
+
+    c = tiny_config(tiny_dataset, **{"model.depth_head": True})
+    model = experiment.build_model(c)
+    b = experiment.example_batch(c, 2)
+    variables = jax.jit(functools.partial(model.init, train=False))(
+        jax.random.PRNGKey(0), b["image"], b["floorplan"], jnp.zeros((2, 1, 4)), jnp.zeros((2, 1), jnp.int32),
+        b["wh"], b["resolution"])
+    image = jnp.asarray(np.random.default_rng(0).normal(size=b["image"].shape).astype(np.float32))
+    grid = model.apply(variables, image, method=Stage1Model.image_grid)
+    depth = np.asarray(raymatch.depth_fn(model)(variables, image))
+    assert depth.shape == (2, c.model.depth_columns) and np.ptp(depth) > 0
+    np.testing.assert_allclose(np.asarray(raymatch.depth_fn(model, from_grid=True)(variables, grid)), depth, rtol=1e-5)
 
 
 def test_oracle_cli_writes_predictions_summary_and_timings(tiny_dataset, tmp_path, capsys):

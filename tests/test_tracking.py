@@ -11,6 +11,7 @@ import pytest
 
 from cf2loc_jax.core import geometry
 from cf2loc_jax.evaluation import raymatch
+from cf2loc_jax.models.stage1 import Stage1Model
 from cf2loc_jax.tracking import histogram, particle
 
 QUIET = particle.TrackerConfig(xy_rel=0.0, xy_abs_m=0.0, theta_rel=0.0, theta_abs_deg=0.0)
@@ -184,6 +185,15 @@ def test_one_cf2loc_frame_on_a_tiny_run(trained_refiner):
     w = np.exp(np.asarray(state2.log_weights))
     assert np.all(w[~alive] < 1e-6)
     assert np.all(np.isfinite(np.asarray(out2.pose))) and np.all((np.asarray(out2.confidence) >= 0) & (np.asarray(out2.confidence) <= 1 + 1e-6))
+    # The photo's image grid computed once outside (shared with the depth head) gives the same frame.
+    image = jnp.asarray(np.random.default_rng(0).normal(size=(b, *run.config.data.image_size, 3)).astype(np.float32))
+    grid = run.stage1.apply(run.stage1_vars, image, method=Stage1Model.image_grid)
+    args = (variables, state, jnp.array([[10.0, 0, 0.1]] * b))
+    _, own = particle.track_frame(run.stage1, run.refiner, *args, inputs._replace(image=image), jax.random.PRNGKey(1),
+                                  sampler, cfg, 0.02)
+    _, shared = particle.track_frame(run.stage1, run.refiner, *args, inputs._replace(image=image, image_grid=grid),
+                                     jax.random.PRNGKey(1), sampler, cfg, 0.02)
+    np.testing.assert_allclose(np.asarray(shared.pose), np.asarray(own.pose), rtol=1e-5, atol=1e-4)
 
 
 def test_raymatch_likelihood_at_a_corner_is_the_volumes_entry():

@@ -415,15 +415,18 @@ def require_depth_head(model, run_dir: str) -> None:
         raise InputError("this run has no depth head (model.depth_head is off); --method raymatch needs one", run_dir)
 
 
-def _image_depth(module, image: jax.Array) -> jax.Array:
-    tokens, _ = module.image_encoder(image, False)
+def _image_depth(module, image: jax.Array | None, image_grid: jax.Array | None = None) -> jax.Array:
+    tokens, _ = module.image_encoder(image, False, image_grid)
     return module.predict_depth(tokens)
 
 
 @functools.lru_cache(maxsize=4)
-def depth_fn(model) -> Callable:
+def depth_fn(model, from_grid: bool = False) -> Callable:
     """The jitted ``(variables, image [B, H, W, 3]) -> depth40 [B, D]`` of a stage-1 model: only the
-    image branch and the depth head run (the map branch does not feed them)."""
+    image branch and the depth head run (the map branch does not feed them); ``from_grid``: from
+    the photo's ``Stage1Model.image_grid`` instead (computed once for several users of the photo)."""
+    if from_grid:
+        return jax.jit(lambda variables, grid: model.apply(variables, None, grid, method=_image_depth))
     return jax.jit(lambda variables, image: model.apply(variables, image, method=_image_depth))
 
 

@@ -134,6 +134,7 @@ class FrameInputs(NamedTuple):
     full_map: jax.Array
     free: jax.Array
     grids: Grids | None = None
+    image_grid: jax.Array | None = None  # the photo's Stage1Model.image_grid, when computed once outside
 
 
 class FrameOutput(NamedTuple):
@@ -359,7 +360,8 @@ def track_frame(stage1: Stage1Model, refiner: DenseRefiner | None, variables: An
     chex.assert_shape(inputs.wh, (b, 2))
     v1 = variables["stage1"]
     k_motion, k_prop, k_lik, k_res, k_uni = jax.random.split(key, 5)
-    encoding = stage1.apply(v1, inputs.image, inputs.floorplan, method=Stage1Model.encode)
+    encoding = stage1.apply(v1, inputs.image if inputs.image_grid is None else None, inputs.floorplan,
+                            image_grid=inputs.image_grid, method=Stage1Model.encode)
     context = stage1.apply(v1, encoding, inputs.wh, inputs.resolution, method=Stage1Model.context)
     if state is not None:
         chex.assert_shape(odometry_px, (b, 3))

@@ -24,6 +24,7 @@ from cf2loc_jax.evaluation import raymatch
 from cf2loc_jax.floorplan import plan as floorplan
 from cf2loc_jax.localization.inference import LoadedRun, SamplerConfig
 from cf2loc_jax.models import experiment
+from cf2loc_jax.models.stage1 import Stage1Model
 from cf2loc_jax.tracking import histogram, particle
 
 CF2LOC = "cf2loc"
@@ -134,6 +135,11 @@ def _cf2loc_fn(stage1, refiner, sampler: SamplerConfig, cfg: particle.TrackerCon
 
 
 @functools.lru_cache(maxsize=8)
+def _image_grid_fn(stage1):
+    return jax.jit(lambda variables, image: stage1.apply(variables, image, method=Stage1Model.image_grid))
+
+
+@functools.lru_cache(maxsize=8)
 def _histogram_fn(cfg: histogram.HistogramConfig):
     return jax.jit(functools.partial(histogram.filter_frame, cfg=cfg))
 
@@ -193,7 +199,10 @@ def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...],
     sampler = SamplerConfig.from_config(run.config)
     variables = {"stage1": run.stage1_vars, "refiner": run.refiner_vars}
     representation = run.refiner.config.representation if run.two_stage else "gray"
-    depth = raymatch.depth_fn(run.stage1) if HIST_LEARNED in methods else None
+    # CF2Loc and the depth head read the same photo features: computed once a frame, each method's
+    # frame time includes them
+    shared = CF2LOC in methods and HIST_LEARNED in methods
+    depth = raymatch.depth_fn(run.stage1, from_grid=shared) if HIST_LEARNED in methods else None
     layout_sign = ds.frames.layout.ray_sign
     fill = 255.0 if representation == "gray" else float(floorplan.LABEL_OTHER)
     grays = [ds.frames.maps(s.scene_index, "gray") for s in seqs]
@@ -227,13 +236,16 @@ def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...],
         res_b = jnp.full((len(cs),), res, jnp.float32)
         for k, batch in enumerate(_frames(ds, run, chunk, batch_size, photo)):
             odo_m = None if k == 0 else jnp.asarray(np.stack([s.odometry[k - 1] for s in cs]), jnp.float32)
+            image = jnp.asarray(batch["image"])
+            grid, grid_ms = _timed(_image_grid_fn(run.stage1), run.stage1_vars, image) if shared else (None, 0.0)
             if CF2LOC in methods:
-                inputs = particle.FrameInputs(jnp.asarray(batch["image"]), jnp.asarray(batch["floorplan"]),
+                inputs = particle.FrameInputs(image, jnp.asarray(batch["floorplan"]),
                                               jnp.asarray(batch["wh"]), jnp.asarray(batch["resolution"]),
-                                              jnp.asarray(full), jnp.asarray(free), cf_grids)
+                                              jnp.asarray(full), jnp.asarray(free), cf_grids, grid)
                 odo_px = None if odo_m is None else odo_m.at[:, :2].divide(res)
                 key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), k), chunk[0])
                 (state, fo), ms = _timed(fn, variables, state, odo_px, inputs, key)
+                ms += grid_ms
                 rec = out[CF2LOC]
                 rec["pose"][chunk, k], rec["coarse"][chunk, k] = np.asarray(fo.pose), np.asarray(fo.coarse)
                 rec["confidence"][chunk, k] = np.asarray(fo.confidence)
@@ -248,10 +260,11 @@ def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...],
                 if m == HIST_ORACLE:
                     d = np.asarray(batch["depth"])
                 else:
-                    d = np.asarray(jax.device_get(depth(run.stage1_vars, jnp.asarray(batch["image"]))))
+                    d = np.asarray(jax.device_get(depth(run.stage1_vars, image if grid is None else grid)))
                 rays = jnp.asarray(raymatch.depth_to_rays(d, hcfg.raymatch, layout_sign), jnp.float32)
                 beliefs[m], pose, conf = jax.block_until_ready(hfn(beliefs[m], odo_m, rays, grids, res_b))
                 ms = 1e3 * (time.perf_counter() - t0)  # the depth head and the rays count too
+                ms += grid_ms if m == HIST_LEARNED else 0.0
                 rec = out[m]
                 rec["pose"][chunk, k] = rec["coarse"][chunk, k] = np.asarray(pose)
                 rec["confidence"][chunk, k] = np.asarray(conf)
