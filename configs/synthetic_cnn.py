@@ -11,7 +11,8 @@ Deviations from configs/s3d.py (each a config field, see docs/deviations.md):
 - depth head: the CNN learns from scratch, so an auxiliary L1 loss on depth40 (which every
   dataset layout carries) stands in for DA-V2's depth pretraining; measured on the synthetic
   test split it roughly doubles coarse 1 m recall at this budget (recorded only here);
-- floorplan 64x64 (8x8 map tokens) and ResNet widths (32, 64) instead of 256x256 and (64, 128);
+- floorplan 64x64 (8x8 map tokens) and ResNet widths (32, 64) instead of 256x256 and (64, 128); 96x96
+  was measured no better on apartments and real layouts at 1.6x the step (docs/results.md#real-homes);
 - per-step cosine LR with warmup (few epochs);
 - model selection by validation 1 m + 30 deg recall on all validation photos (official: 1 m recall).
 

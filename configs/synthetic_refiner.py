@@ -3,8 +3,8 @@
 
 Deviations from configs/s3d_refiner.py (config fields, docs/deviations.md): crops resized to
 96x96 (12x12 tokens of 0.42 m) instead of 256x256, ResNet widths (32, 64) and one context block
-instead of two, a per-step cosine LR with warmup over a 600-step budget (about 4 minutes on the slower of our
-2-core machines, an AMD EPYC).
+instead of two, a per-step cosine LR with warmup over a 450-step budget (about 2 minutes on the AMD EPYC
+Zen 4 2-core machine; 600 steps until 2026-12-25).
 The crop (5 m, oriented), the jitter, the losses and the model selection are the official ones.
 Beyond the paper (docs/results.md): the refiner sees the 8 mean-shift modes of the particles (``modes``:
 mean_shift, k = 8; official: the top-density particle, k = 1) and the best-scored refined one wins.
@@ -34,8 +34,8 @@ def get_config():
     c.modes.method = "mean_shift"
     c.modes.k = 8
 
-    c.train.max_steps = 600
+    c.train.max_steps = 450  # 600 until the quickstart's 20 minutes had to hold the real-layout world too
     c.train.log_every_steps = 25
-    c.train.eval_every_steps = 300
+    c.train.eval_every_steps = 450  # once, at the end: the last step was the best in every quickstart run
     c.train.val_max_queries = 160
     return c

@@ -102,16 +102,17 @@ def pad_stack(arrays: list[np.ndarray], fill, shape: tuple[int, int] | None = No
 
 
 def _chunks(seqs: list[Sequence], batch: int, sizes: list[int]) -> Iterator[list[int]]:
-    """Indices of sequences with one length and resolution, ``batch`` at a time, in order of
-    ``sizes`` (the maps' areas): the histogram filter's grids are padded to the chunk's largest, and
+    """Indices of sequences with one length and resolution, at most ``batch`` at a time in chunks
+    of even size, in order of ``sizes`` (the maps' areas): the histogram filter's grids are padded to the chunk's largest, and
     its cost grows with their area, so small homes go with small homes."""
     groups: dict[tuple[int, float], list[int]] = {}
     for i, s in enumerate(seqs):
         groups.setdefault((len(s.frame_ids), float(s.resolution)), []).append(i)
     for idx in groups.values():
         idx = sorted(idx, key=lambda i: sizes[i])
-        for start in range(0, len(idx), batch):
-            yield idx[start:start + batch]
+        size = -(-len(idx) // -(-len(idx) // batch))  # even chunks (18 walks: 9 + 9, not 16 + 2): fewer compiles
+        for start in range(0, len(idx), size):
+            yield idx[start:start + size]
 
 
 RASTER_BUCKET_PX = 256  # CF2Loc's rasters are padded to a multiple of this: one compiled shape per call
