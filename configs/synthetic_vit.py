@@ -36,7 +36,7 @@ def get_config():
     # cache build, the CNN's quickstart time bought 1,750 steps (docs/results.md); 1,500 since the
     # apartments and the real-layout world joined the quickstart (its 20 minutes, docs/results.md#real-homes).
     c.train.max_steps = 1500
-    # Validated at the middle and the end: the last step was the best of 500/1000/1500/1750 in all four
+    # Validated at the middle and the end: the last step was the best of 500/1000/1500/1750 in all five
     # quickstart runs at 1,750 steps, and each pass over the 128 validation photos costs ~7 s.
     c.train.eval_every_steps = 750
     return c
