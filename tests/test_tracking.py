@@ -100,7 +100,7 @@ def test_tracking_chunks_group_maps_of_one_size_and_pad_to_one_shape():
     assert list(run._chunks(seqs, 2, sizes)) == [[1, 3], [2, 0], [4]]  # by size within one walk length
     assert [len(c) for c in run._chunks(seqs[:1] * 18, 16, [0] * 18)] == [9, 9]  # even: one compiled shape
     rasters = [np.zeros((300, 100)), np.zeros((10, 513))]
-    assert run.raster_shape(rasters) == (512, 768)
+    assert run.padded_shape(rasters) == (512, 768)
     stacked = run.pad_stack([np.ones((3, 2)), np.ones((1, 4))], 0.0, (4, 5))
     assert stacked.shape == (2, 4, 5) and stacked.sum() == 10
     with pytest.raises(ValueError, match="smaller"):

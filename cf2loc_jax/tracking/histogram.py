@@ -60,18 +60,11 @@ class Grids(NamedTuple):
     step_px: jax.Array
 
 
-def grid_shape(tables: list[raymatch.LookupTable], bucket: int = 1) -> tuple[int, int]:
-    """``(rows, cols)`` of the largest of ``tables``, rounded up to a multiple of ``bucket`` cells
-    (fewer compiled shapes)."""
-    rows, cols = max(t.ranges.shape[0] for t in tables), max(t.ranges.shape[1] for t in tables)
-    return -(-rows // bucket) * bucket, -(-cols // bucket) * bucket
-
-
 def stack_grids(tables: list[raymatch.LookupTable], frees: list[np.ndarray],
                 shape: tuple[int, int] | None = None) -> Grids:
     """Pad per-sequence tables (and the free rasters ``[H, W]`` of their maps) to one shape:
     ``shape`` (at least the largest table's) or the largest table's (the filter's cost grows with it)."""
-    rows, cols = tight = grid_shape(tables)
+    rows, cols = tight = max(t.ranges.shape[0] for t in tables), max(t.ranges.shape[1] for t in tables)
     if shape is not None:
         if shape[0] < tight[0] or shape[1] < tight[1]:
             raise ValueError(f"stack_grids: shape {shape} is smaller than the largest table {tight}")

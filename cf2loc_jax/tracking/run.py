@@ -119,13 +119,13 @@ RASTER_BUCKET_PX = 256  # CF2Loc's rasters are padded to a multiple of this: one
 GRID_BUCKET_CELLS = 64  # and its lookup tables (the raymatch likelihood) to a multiple of this
 
 
-def raster_shape(rasters: list[np.ndarray]) -> tuple[int, int]:
-    """The padded ``(H, W)`` every chunk's CF2Loc rasters share: the largest, rounded up to
-    :data:`RASTER_BUCKET_PX` (the particle filter's cost does not grow with it; each new shape
-    would compile the tracker again, ~10 s on a CPU)."""
+def padded_shape(arrays: list[np.ndarray], bucket: int = RASTER_BUCKET_PX) -> tuple[int, int]:
+    """The ``(H, W)`` every chunk's CF2Loc inputs share (rasters, lookup tables): the largest of
+    ``arrays``, rounded up to a multiple of ``bucket`` (the particle filter's cost does not grow
+    with it; each new shape would compile the tracker again, ~10 s on a CPU)."""
     def up(n: int) -> int:
-        return -(-n // RASTER_BUCKET_PX) * RASTER_BUCKET_PX
-    return up(max(r.shape[0] for r in rasters)), up(max(r.shape[1] for r in rasters))
+        return -(-n // bucket) * bucket
+    return up(max(a.shape[0] for a in arrays)), up(max(a.shape[1] for a in arrays))
 
 
 @functools.lru_cache(maxsize=8)
@@ -219,8 +219,8 @@ def run_sequences(ds: SequenceDataset, run: LoadedRun, methods: tuple[str, ...],
             tables.append(raymatch.cached_table(g, float(s.resolution), rcfg, name, grid, raymatch_cache))
     bar = tqdm(total=sum(len(s.frame_ids) for s in seqs), desc=f"track {ds.frames.split}", unit="frame",
                disable=not progress, dynamic_ncols=True)
-    padded = raster_shape(fulls)
-    cf_grid_shape = None if tables is None else histogram.grid_shape(tables, GRID_BUCKET_CELLS)
+    padded = padded_shape(fulls)
+    cf_grid_shape = None if tables is None else padded_shape([t.ranges for t in tables], GRID_BUCKET_CELLS)
     for chunk in _chunks(seqs, batch_size, [g.size for g in grays]):  # the filter's tables padded to the chunk's largest
         cs = [seqs[i] for i in chunk]
         res = float(cs[0].resolution)

@@ -63,14 +63,13 @@ def tree_sha256(tree: Any) -> str:
 @dataclasses.dataclass
 class FrozenPath:
     """The frozen image path of a config: a jitted ``fn(images [B, H, W, 3]) -> [B, *shape]``,
-    the per-frame shape and the fingerprint; for a refiner, also ``from_grid``, the same tokens
-    from the stage-1 run's cached image grid (its cache: ``source``, the stage-1 frozen path)."""
+    the per-frame shape and the fingerprint; for a refiner on a frozen stage 1, also ``from_grid``,
+    the same tokens from the stage-1 run's cached image grid."""
 
     fn: Callable[[jax.Array], jax.Array]
     shape: tuple[int, ...]
     fingerprint: dict
     from_grid: Callable[[jax.Array], jax.Array] | None = None
-    source: "FrozenPath | None" = None
 
 
 def _stage1_weights(config: ml_collections.ConfigDict):
@@ -123,7 +122,6 @@ def frozen_path(config: ml_collections.ConfigDict, stage1: tuple | None = None,
     path = FrozenPath(fn, shape, fingerprint(config, model, params, precision))
     if config.stage == 2 and s1_config.model.freeze_image_backbone:
         path.from_grid = jax.jit(lambda grid: model.apply(variables, None, grid, method=method))
-        path.source = frozen_path(s1_config, variables=s1_vars)
     return path
 
 
@@ -147,17 +145,19 @@ class _Photo:
         return prepare_image(self.ds.read_image(int(index)), self.cfg)
 
 
-def _grid_source(path: FrozenPath, root: str, datasets: dict[str, FrameDataset]) -> dict[str, SplitFeatures]:
+def _grid_source(path: FrozenPath, stage1: tuple | None, root: str,
+                 datasets: dict[str, FrameDataset]) -> dict[str, SplitFeatures]:
     """The stage-1 cache at ``root`` as the input of a refiner's cache (``cache build --from``),
     per split; refused unless it holds the image grid of this refiner's stage-1 run, for these frames."""
-    if path.source is None:
+    if path.from_grid is None:
         raise InputError("--from builds a refiner's cache from its stage-1 run's cache: this config is not a "
                          "refiner on a stage-1 run with a frozen image backbone", root)
+    source = frozen_path(stage1[0], variables=stage1[2])  # the stage-1 run's own frozen path
     store = FeatureStore.open(root)
-    store.require(path.source.fingerprint)
-    if tuple(store.shape) != tuple(path.source.shape):
+    store.require(source.fingerprint)
+    if tuple(store.shape) != tuple(source.shape):
         raise InputError(f"the cache holds features of shape {store.shape}, the stage-1 run's image grid is "
-                         f"{path.source.shape}", root)
+                         f"{source.shape}", root)
     return {split: store.split(split, len(ds), frames_sha256(ds)) for split, ds in datasets.items()}
 
 
@@ -169,7 +169,7 @@ def build(config: ml_collections.ConfigDict, out: str, splits: tuple[str, ...], 
     (the same tokens, without running the frozen backbone again). Returns ``{split: frames written now}``."""
     path = frozen_path(config, stage1)
     datasets = {split: experiment.open_split(config, split, progress=False) for split in splits}  # before --out is made
-    grids = None if from_cache is None else _grid_source(path, from_cache, datasets)
+    grids = None if from_cache is None else _grid_source(path, stage1, from_cache, datasets)
     writer = StoreWriter(out, path.fingerprint, path.shape, dtype, shard_size)
     data_cfg = experiment.data_config(config)
     written = {}
